@@ -45,7 +45,8 @@ def _timeit(fn, n: int, warm: int = 2) -> list[float]:  # type: ignore[no-untype
     return out
 
 
-def bench_extractor(threads: int, n: int) -> list[tuple[str, str, float, float]]:
+def bench_extractor(threads: int, n: int) -> list[tuple[str, str, float, float, float]]:
+    """(name, setting, rate Hz (median), best s, mean cosine of the features to fp32) per extractor."""
     import torch
 
     from runtime.features import Backend, ExtractorConf, Facet, Precision, RootSiftExtractor, random_vit_extractor
@@ -54,18 +55,26 @@ def bench_extractor(threads: int, n: int) -> list[tuple[str, str, float, float]]
     rng = np.random.default_rng(0)
     img = (rng.random((224, 298, 3)) * 255).astype(np.uint8)
     rows = []
-    for prec in (Precision.FP32, Precision.BF16):
+    for prec, compiled in ((Precision.FP32, False), (Precision.BF16, False), (Precision.BF16, True)):
         conf = ExtractorConf(
-            backend=Backend.DINO_V1, layer=9, facet=Facet.KEY, input_hw=(224, 298), precision=prec, threads=threads
+            backend=Backend.DINO_V1, layer=9, facet=Facet.KEY, input_hw=(224, 298), precision=prec, threads=threads,
+            compile=compiled,
         )
         ex = random_vit_extractor(conf, "dino_vits8")
+        t0 = time.perf_counter()
+        feats = ex(img)  # the compiled variant compiles here
+        if prec is Precision.FP32:
+            ref = feats
+        cos = float(np.mean(np.sum(feats * ref, 1) / np.linalg.norm(feats, axis=1) / np.linalg.norm(ref, axis=1)))
+        setup = f", compile {time.perf_counter() - t0:.0f} s" if compiled else ""
         ts = _timeit(lambda ex=ex: ex(img), n)
         med = statistics.median(ts)
-        rows.append((f"ViT-S/8 224x298 L9 key {prec.value}", f"{threads} threads", 1 / med, min(ts)))
+        name = f"ViT-S/8 224x298 L9 key {prec.value}" + (" torch.compile" if compiled else "")
+        rows.append((name, f"{threads} threads{setup}", 1 / med, min(ts), cos))
     ex2 = RootSiftExtractor(ExtractorConf())
     tile = (rng.random((500, 500, 3)) * 255).astype(np.uint8)
     ts = _timeit(lambda: ex2(tile), n)
-    rows.append(("RootSIFT 128x128 (default preset)", "OpenCV", 1 / statistics.median(ts), min(ts)))
+    rows.append(("RootSIFT 128x128 (default preset)", "OpenCV", 1 / statistics.median(ts), min(ts), float("nan")))
     return rows
 
 
@@ -171,16 +180,20 @@ def main(argv: list[str] | None = None) -> int:
     if args.extractor_only:  # child process: OMP_WAIT_POLICY must be set before torch starts OpenMP
         policy = os.environ.get("OMP_WAIT_POLICY", "default")
         for threads in sorted({1, args.threads}):
-            for name, setting, hz, best in bench_extractor(threads, n_rep):
+            for name, setting, hz, best, cos in bench_extractor(threads, n_rep):
                 if threads == 1 and name.startswith("RootSIFT"):
                     continue
-                print(f"| {name} | {setting}, OMP_WAIT_POLICY={policy} | {hz:.2f} | {best:.3f} |", flush=True)
+                fid = "" if cos != cos else f"{cos:.4f}"
+                target = f"{hz / 10.0:.2f}" if "bf16" in name and threads >= 2 else ""
+                print(f"| {name} | {setting}, OMP_WAIT_POLICY={policy} | {hz:.2f} | {best:.3f} | {fid} | {target} |",
+                      flush=True)
         return 0
     sizes = [1_000, 10_000] if args.quick else [1_000, 10_000, 100_000]
     load = os.getloadavg()[0]
     print(f"machine: {os.cpu_count()} cores, load average {load:.1f} at start (other processes slow every number)\n")
 
-    print("| extractor | setting | rate Hz (median) | best s |\n|---|---|---:|---:|", flush=True)
+    print("| extractor | setting | rate Hz (median) | best s | cosine to fp32 | ratio to 10 Hz target |\n"
+          "|---|---|---:|---:|---:|---:|", flush=True)
     # ACTIVE (spinning) OpenMP workers are fastest on idle cores; PASSIVE ones yield the core, which is
     # what a companion computer running VIO beside VPR (or a shared build machine) needs.
     for policy in ("ACTIVE", "PASSIVE"):
@@ -188,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
         subprocess.run(
             child + (["--quick"] if args.quick else []), env={**os.environ, "OMP_WAIT_POLICY": policy}, check=True
         )
-    print("| paper: DINO ViT-S/8 | Jetson Xavier NX GPU | 1.934 | |")
+    print("| paper: DINO ViT-S/8 | Jetson Xavier NX GPU | 1.934 | | | |")
 
     med, best = bench_vlad(n_rep * 3)
     print("\n| VLAD | ms (median) | best ms |\n|---|---:|---:|")

@@ -168,3 +168,29 @@ def test_extractor_bf16_matches_fp32_and_drops_later_blocks() -> None:
     assert cos.min() > 0.98
     assert len(f32.model.blocks) == 2
     assert f32.positions.shape == (80, 2)
+
+
+def test_compiled_extractor_matches_eager_and_falls_back_on_failure(monkeypatch: pytest.MonkeyPatch) -> None:
+    img = (np.random.default_rng(1).random((40, 52, 3)) * 255).astype(np.uint8)
+    base = ExtractorConf(backend=Backend.DINO_V1, layer=1, facet=Facet.KEY, input_hw=(32, 40))
+    eager = ViTExtractor(base, random_vit(V1, seed=4), weights_sha256="x")
+    comp = ViTExtractor(dataclasses.replace(base, compile=True), random_vit(V1, seed=4), weights_sha256="x")
+    assert not comp.compiled  # compiles on the first frame, not at construction
+    a, b = eager(img), comp(img)
+    assert comp.compiled
+    np.testing.assert_allclose(b, a, rtol=1e-3, atol=1e-4)
+    # a batch of two images takes the eager path (a compiled graph is specialised to one image)
+    two = comp.extract_batch([img, img[::-1].copy()])
+    np.testing.assert_allclose(two[0], a, rtol=1e-3, atol=1e-4)
+
+    # A board without a working compiler: the failure is caught once and the eager model answers.
+    def broken(*_a: object, **_k: object) -> object:
+        def fail(_x: object) -> object:
+            raise RuntimeError("no C++ compiler found")
+
+        return fail
+
+    monkeypatch.setattr(torch, "compile", broken)
+    fallback = ViTExtractor(dataclasses.replace(base, compile=True), random_vit(V1, seed=4), weights_sha256="x")
+    np.testing.assert_allclose(fallback(img), a, rtol=1e-6, atol=1e-6)
+    assert not fallback.compiled

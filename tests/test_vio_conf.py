@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import yaml
 
-from runtime.errors import FlightFormatError
+from runtime.errors import ConfigError, FlightFormatError
 from runtime.flight.reader import ImuNoise as FlightImuNoise
 from runtime.vio.conf import Factorization, Smoother, make_conf
 from runtime.vio.pipeline import conf_for_flight, flight_acc_bias
@@ -36,7 +36,7 @@ def test_enum_values_are_accepted_by_value():
     assert c.backend.smoother is Smoother.INCREMENTAL
     assert c.backend.factorization is Factorization.CHOLESKY
     assert make_conf().backend.smoother is Smoother.BATCH
-    with pytest.raises(ValueError):
+    with pytest.raises(ConfigError, match="smoother"):
         make_conf("default", {"backend": {"smoother": "sometimes"}})
 
 

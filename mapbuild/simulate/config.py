@@ -4,16 +4,12 @@
 
 from __future__ import annotations
 
-import dataclasses
 import enum
-import types
-import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from runtime.config import resolve
-from runtime.errors import ConfigError
+from runtime.config import coerce_fields, resolve
 
 
 class Pattern(enum.Enum):
@@ -180,45 +176,11 @@ class SimConf:
     overwrite: bool = False
 
 
-def _coerce_value(tp: Any, value: Any) -> Any:
-    if value is None:
-        return None
-    origin = typing.get_origin(tp)
-    if origin in (typing.Union, types.UnionType):
-        for arg in typing.get_args(tp):
-            if arg is type(None):
-                continue
-            try:
-                return _coerce_value(arg, value)
-            except (ValueError, TypeError):
-                continue
-        return value
-    if isinstance(tp, type) and issubclass(tp, enum.Enum):
-        return value if isinstance(value, tp) else tp(value)
-    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
-        return value if isinstance(value, tp) else coerce(tp, value)
-    if origin is tuple and isinstance(value, (list, tuple)):
-        return tuple(value)
-    return value
-
-
 def coerce(cls: type[Any], d: Mapping[str, Any]) -> dict[str, Any]:
     """A mapping (e.g. ``flight.yaml``'s ``config`` or CLI overrides) with Enum values given by their value and
     tuples given as lists, converted to the field types of ``cls``; unknown keys are left for ``resolve`` to
     reject."""
-    hints = typing.get_type_hints(cls)
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        if k in hints and dataclasses.is_dataclass(hints[k]) and isinstance(v, Mapping):
-            out[k] = coerce(hints[k], v)
-        elif k in hints:
-            try:
-                out[k] = _coerce_value(hints[k], v)
-            except ValueError:
-                raise ConfigError(k, f"{v!r} is not valid", hint=f"expected {hints[k]}") from None
-        else:
-            out[k] = v
-    return out
+    return coerce_fields(cls, d)
 
 
 def load_conf(*layers: Mapping[str, Any] | None) -> SimConf:

@@ -15,7 +15,8 @@ records it; descriptors of a query are only comparable with the pack's when the 
 from __future__ import annotations
 
 import enum
-from collections.abc import Sequence
+import logging
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -29,6 +30,8 @@ from runtime.features.vit import KNOWN_ARCHS, Facet, VisionTransformer, load_vit
 
 F32 = NDArray[np.float32]
 U8 = NDArray[np.uint8]
+
+log = logging.getLogger(__name__)
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -58,6 +61,10 @@ class ExtractorConf:
     stride: int | None = None  # patch stride override; None = patch size
     precision: Precision = Precision.FP32
     threads: int | None = None  # torch intra-op threads; None leaves torch's setting
+    # torch.compile (inductor, frozen weights) of the one-image path: about 1.4x the eager bf16 rate on a
+    # 2-core CPU (bench/vpr.py). It compiles on the first frame (tens of seconds; cached on disk by torch)
+    # and falls back to eager, with a warning, where it cannot (no C++ compiler on the board).
+    compile: bool = False
     mean: tuple[float, float, float] = IMAGENET_MEAN
     std: tuple[float, float, float] = IMAGENET_STD
     sift_step: int = 8  # grid step of dense RootSIFT, pixels of the resized image
@@ -128,6 +135,8 @@ class ViTExtractor:
         self.model.to(self._dtype)
         self._mean = torch.tensor(conf.mean, dtype=torch.float32).view(1, 3, 1, 1)
         self._std = torch.tensor(conf.std, dtype=torch.float32).view(1, 3, 1, 1)
+        self._compiled: Callable[[torch.Tensor], torch.Tensor] | None = None
+        self._compile_failed = False
 
     @property
     def dim(self) -> int:
@@ -169,9 +178,31 @@ class ViTExtractor:
         x = torch.from_numpy(arr).permute(0, 3, 1, 2).float().div_(255.0)
         return ((x - self._mean) / self._std).to(self._dtype)
 
+    def _facet(self, x: torch.Tensor) -> torch.Tensor:
+        return self.model.facet(x, self.conf.layer, self.conf.facet)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """The facet of a normalised input batch (call under ``torch.inference_mode``). One-image batches
+        take the compiled path when ``conf.compile`` (batches of other sizes would each recompile)."""
+        if self.conf.compile and x.shape[0] == 1 and not self._compile_failed:
+            if self._compiled is None:
+                self._compiled = torch.compile(self._facet, dynamic=False, options={"freezing": True})
+            try:
+                return self._compiled(x)
+            except Exception as exc:  # noqa: BLE001 - any compiler failure leaves the eager model, which works
+                self._compile_failed = True
+                log.warning("torch.compile of the extractor failed (%s: %s); running it eagerly",
+                            type(exc).__name__, str(exc).splitlines()[0] if str(exc) else "")
+        return self._facet(x)
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the one-image path runs compiled (False before the first frame or after a fallback)."""
+        return self._compiled is not None and not self._compile_failed
+
     def extract_batch(self, images: Sequence[U8]) -> list[F32]:
         with torch.inference_mode():
-            out = self.model.facet(self._tensor(images), self.conf.layer, self.conf.facet)
+            out = self.forward(self._tensor(images))
         arr = out.float().numpy()
         return [np.ascontiguousarray(a) for a in arr]
 

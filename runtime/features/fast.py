@@ -115,7 +115,7 @@ class FrameExtractor:
         self._load(image)
         ex = self.extractor
         with torch.inference_mode():
-            out = ex.model.facet(self._in, ex.conf.layer, ex.conf.facet)
+            out = ex.forward(self._in)
         return np.ascontiguousarray(out[0].float().numpy())
 
 

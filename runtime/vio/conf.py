@@ -6,7 +6,7 @@ import enum
 from dataclasses import dataclass, field
 from typing import Any
 
-from runtime.config import resolve
+from runtime.config import coerce_enum_fields, resolve
 
 
 class RansacModel(enum.Enum):
@@ -34,18 +34,6 @@ class Factorization(enum.Enum):
     CHOLESKY = "CHOLESKY"
 
 
-def _coerce_enums(obj: Any) -> None:
-    """Accept enum values given by value (presets, CLI overrides, a config read back from JSON)."""
-    import dataclasses
-    import typing
-
-    for f in dataclasses.fields(obj):
-        t = typing.get_type_hints(type(obj)).get(f.name)
-        v = getattr(obj, f.name)
-        if isinstance(t, type) and issubclass(t, enum.Enum) and not isinstance(v, t):
-            object.__setattr__(obj, f.name, t(v))
-
-
 @dataclass(frozen=True)
 class FrontendConf:
     max_features: int = 180
@@ -66,7 +54,7 @@ class FrontendConf:
     kf_min_dt_s: float = 0.12
 
     def __post_init__(self) -> None:
-        _coerce_enums(self)
+        coerce_enum_fields(self)
 
 
 @dataclass(frozen=True)
@@ -80,7 +68,7 @@ class ImuConf:
     integration_sigma: float = 1e-4
     noise_inflation: float = 3.0  # applied to a flight's datasheet densities (see pipeline.conf_for_flight)
     min_gyro_noise: float = 1e-4
-    min_acc_noise: float = 1e-3
+    min_acc_noise: float = 2e-3
     min_gyro_walk: float = 1e-5
     min_acc_walk: float = 1e-4
     # Offline accelerometer-bias calibration (body frame, m/s^2). None: the flight's own calibration when
@@ -121,7 +109,7 @@ class BackendConf:
     lm_lambda_initial: float = 1e-5  # Levenberg-Marquardt damping at each keyframe's first iteration
 
     def __post_init__(self) -> None:
-        _coerce_enums(self)
+        coerce_enum_fields(self)
 
 
 @dataclass(frozen=True)

@@ -20,14 +20,12 @@ Presets (``--preset``):
 
 from __future__ import annotations
 
-import dataclasses
-import enum
 import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from runtime.config import resolve, to_dict
+from runtime.config import from_dict, to_dict
 from runtime.errors import ConfigError
 from runtime.features.extractor import Backend, ExtractorConf, Precision
 from runtime.features.vit import Facet
@@ -114,33 +112,7 @@ C = typing.TypeVar("C")
 def conf_from_dict(cls: type[C], d: Mapping[str, Any]) -> C:
     """Rebuild a (nested) frozen config from its JSON form (:func:`runtime.config.to_dict`), coercing
     strings back to Enums and lists to tuples; unknown keys raise :class:`ConfigError`."""
-    hints = typing.get_type_hints(cls)
-    kwargs: dict[str, Any] = {}
-    for k, v in d.items():
-        if k not in hints:
-            raise ConfigError(k, f"unknown setting for {cls.__name__}")
-        kwargs[k] = _coerce(hints[k], v, k)
-    return resolve(cls, kwargs)
-
-
-def _coerce(tp: Any, v: Any, name: str) -> Any:
-    if v is None:
-        return None
-    origin = typing.get_origin(tp)
-    args = typing.get_args(tp)
-    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
-        inner = [a for a in args if a is not type(None)]
-        return _coerce(inner[0], v, name) if len(inner) == 1 else v
-    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
-        return conf_from_dict(tp, v) if isinstance(v, Mapping) else v
-    if isinstance(tp, type) and issubclass(tp, enum.Enum):
-        try:
-            return v if isinstance(v, tp) else tp(v)
-        except ValueError:
-            raise ConfigError(name, f"{v!r} is not one of {[e.value for e in tp]}") from None
-    if origin is tuple:
-        return tuple(v)
-    return v
+    return from_dict(cls, d)
 
 
 __all__ = [

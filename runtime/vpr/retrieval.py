@@ -117,10 +117,11 @@ class Retriever:
         precision: Precision | None = None,
         threads: int | None = None,
         exact: bool = False,
+        compile: bool | None = None,
     ) -> Retriever:
         """Load from a :class:`runtime.pack.MapPack` (or its path). ``extractor`` overrides the pack's own
-        (it must have the same identity); ``precision``/``threads`` tune the pack's own; ``exact`` ignores
-        an approximate index."""
+        (it must have the same identity); ``precision``/``threads``/``compile`` tune the pack's own; ``exact``
+        ignores an approximate index."""
         if isinstance(pack, (str, Path)):
             from runtime.pack import MapPack
 
@@ -135,6 +136,8 @@ class Retriever:
                 ec = replace(ec, precision=precision)
             if threads is not None:
                 ec = replace(ec, threads=threads)
+            if compile is not None:
+                ec = replace(ec, compile=compile)
             extractor = make_extractor(ec)
         check_identity(dst["extractor"], extractor.identity)
         centres = np.asarray(pack.load(VOCAB_ARRAY), dtype=np.float32)
