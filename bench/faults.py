@@ -14,7 +14,9 @@ reported as one. Faults:
   rows 300-399 are produced, then space returns.
 
 For each: exit status, rows written / frames, rows finite, status in and after the fault window, std
-growth during it, time to the next fix after the window, ATE after the window (against gnss_cam0).
+(sqrt(std_e^2 + std_n^2)) growth during it and whether it only grew, the worst error / std in the window (an
+honest std keeps it under ~3), how long after the window the std is back near its level before (fixes
+resumed), time to the next aligned row after the window, ATE after the window (against gnss_cam0).
 Prints a markdown table. ``--world DIR`` reuses a world built before (``DIR/{pack,flight}``).
 """
 
@@ -46,6 +48,7 @@ def build_world(d: Path) -> dict[str, Path]:
 
     if (d / "map.fpack" / "manifest.json").is_file() and (d / "flight" / "mav0").is_dir():
         return {"pack": d / "map.fpack", "flight": d / "flight"}
+    d.mkdir(parents=True, exist_ok=True)
     w = e2e_world(d)
     return {"pack": w["pack"], "flight": w["flight"]}
 
@@ -168,6 +171,12 @@ def analyse(out: Path, truth_flight: Path, fault: str, n_frames: int, rc: int, w
     res["status_in_window"] = ",".join(sorted(set(st[ins]))) if ins.any() else "-"
     if ins.any() and before.any():
         res["std_growth_m"] = f"{sd[before][-1]:.1f} -> {sd[ins].max():.1f}"
+        res["std_monotonic"] = bool(np.all(np.diff(sd[ins]) >= -1e-6))
+        # (a drop can be honest: a late VPR result of a keyframe captured before the fault corrects the part
+        # of the uncertainty from before it)
+        res["std_max_drop_m"] = round(float(max(0.0, -np.diff(sd[ins]).min())) if ins.sum() > 1 else 0.0, 2)
+        back = np.flatnonzero((t >= b) & (sd <= max(2.0 * sd[before][-1], sd[before][-1] + 1.0)))
+        res["std_back_after_s"] = round(float(t[back[0]] - b), 1) if len(back) else None
     after = t >= b
     fix_after = np.flatnonzero(after & (st == "aligned"))
     res["next_fix_after_s"] = round(float(t[fix_after[0]] - b), 1) if len(fix_after) else None
@@ -180,6 +189,8 @@ def analyse(out: Path, truth_flight: Path, fault: str, n_frames: int, rc: int, w
         err = np.hypot(tr.en[:, 0] - te, tr.en[:, 1] - tn)
         m = after & (st == "aligned")
         res["ate_after_m"] = round(float(err[m].mean()), 1) if m.any() else None
+        if ins.any():  # is the reported uncertainty honest while the fault lasts?
+            res["max_err_over_std"] = round(float(np.max(err[ins] / np.maximum(sd[ins], 1e-3))), 2)
     try:
         doc = json.loads((out / "run.json").read_text())
         res["complete"] = bool(doc.get("complete"))
@@ -226,8 +237,9 @@ def main(argv: list[str] | None = None) -> int:
         r["stderr_last"] = tail[:120] if rc != 0 else ""
         rows.append(r)
         print(json.dumps(r), file=sys.stderr)
-    cols = ["fault", "rc", "complete", "rows", "finite", "status_in_window", "std_growth_m", "next_fix_after_s",
-            "ate_after_m", "wall_s", "stderr_last"]
+    cols = ["fault", "rc", "complete", "rows", "finite", "status_in_window", "std_growth_m", "std_monotonic",
+            "std_max_drop_m", "max_err_over_std", "std_back_after_s", "next_fix_after_s", "ate_after_m", "wall_s",
+            "stderr_last"]
     print("\n## Faults in flight (60 s simulated flight, 10 Hz)\n")
     print("| " + " | ".join(cols) + " |")
     print("|" + "---|" * len(cols))

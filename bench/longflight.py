@@ -5,7 +5,8 @@ The flight (eight loops over a generated 700 m map) is simulated once and cached
 pipeline then runs in this process, replaying as fast as the machine allows; every trajectory row records
 the wall clock, so the per-frame processing time (frame interval) is known for every minute of flight, and
 the resident memory (``/proc/self/statm``) is sampled every 10 s of flight. Prints a table per 10-minute
-segment: frames, median/p99 frame time, real-time factor, RSS at the segment's end; plus the RSS slope.
+segment (each row as soon as its segment is done, so a run stopped early keeps its numbers): frames,
+median/p99 frame time, real-time factor, RSS at the segment's end; plus the RSS slope (``DIR/rss-*.txt``).
 """
 
 from __future__ import annotations
@@ -35,8 +36,16 @@ def make_world(d: Path, minutes: float, width: int, height: int, rate: float, wo
     from mapbuild.synthmap import run as synth
 
     d.mkdir(parents=True, exist_ok=True)
-    ortho = synth(SynthMapConf(size_m=700.0, seed=3), d / "map.tif")
-    pack = Path(build([ortho], d / "map.fpack", tile_preset="quick", quiet=True))
+    # Cached across runs: the map and pack are written once (each is renamed into place only when complete),
+    # and the simulator keeps an existing flight with the same configuration, so a rerun goes straight to
+    # the pipeline and a render started earlier with --render-only is reused.
+    ortho = d / "map.tif"
+    if not ortho.is_file():
+        ortho = synth(SynthMapConf(size_m=700.0, seed=3), ortho)
+    pack, done = d / "map.fpack", d / "map.fpack.built"  # the marker: tiling, vocabulary and index all finished
+    if not done.is_file():
+        pack = Path(build([ortho], pack, tile_preset="quick", quiet=True, overwrite=pack.exists()))
+        done.write_text("ok\n")
     duration = minutes * 60.0
     loop_s = 600.0 / 10.0
     t = time.perf_counter()
@@ -53,12 +62,35 @@ def make_world(d: Path, minutes: float, width: int, height: int, rate: float, wo
     return pack, Path(flight)
 
 
-def run_long(pack: Path, flight: Path, out: Path) -> dict[str, Any]:
+def segment_row(a_min: float, b_min: float, t: np.ndarray, stamps: np.ndarray, rss: np.ndarray) -> str | None:
+    """One table row for flight minutes [a, b): frames, frame time p50/p99/max (the wall-clock interval
+    between consecutive output rows), real-time factor, RSS at the segment's end."""
+    m = (t >= a_min * 60) & (t < b_min * 60)
+    if m.sum() < 3:
+        return None
+    dt = np.diff(stamps[m]) * 1e3
+    span = stamps[m][-1] - stamps[m][0]
+    rtf = (t[m][-1] - t[m][0]) / span if span > 0 else float("nan")
+    r = rss[rss[:, 0] <= b_min * 60]
+    r_end = r[-1, 1] if len(r) else float("nan")
+    return (f"| {a_min:g}-{b_min:g} | {int(m.sum())} | {np.percentile(dt, 50):.1f} | {np.percentile(dt, 99):.1f} | "
+            f"{dt.max():.0f} | {rtf:.2f} | {r_end:.0f} |")
+
+
+HEADER = ("| segment [min] | frames | frame time p50 [ms] | p99 [ms] | max [ms] | real-time factor "
+          "| RSS at end [MB] |\n|---|---|---|---|---|---|---|")
+
+
+def run_long(pack: Path, flight: Path, out: Path, seg_min: float, minutes: float) -> dict[str, Any]:
+    """Run the pipeline in this process; prints each segment's row as soon as it is complete (so a run
+    stopped early still leaves its numbers on stdout)."""
+    from array import array
+
     import runtime.localize.pipeline as pl
     from runtime.flight import Flight
 
-    stamps: list[float] = []
-    t_rows: list[int] = []
+    # compact sample stores (8 bytes a value): the bench's own bookkeeping must not show up as a memory slope
+    stamps, t_rows = array("d"), array("q")
     rss: list[tuple[float, float]] = []
     real = pl.TrajectoryWriter
 
@@ -71,18 +103,30 @@ def run_long(pack: Path, flight: Path, out: Path) -> dict[str, Any]:
     pl.TrajectoryWriter = Timed  # type: ignore[misc]
     t0_ns = int(Flight.open(flight).frame_t_ns[0])
     rss.append((0.0, rss_mb()))
+    next_edge = [seg_min]
+    print(HEADER, flush=True)
 
     def progress(_line: str) -> None:
-        if t_rows:
-            rss.append(((t_rows[-1] - t0_ns) * 1e-9, rss_mb()))
+        if not t_rows:
+            return
+        now_s = (t_rows[-1] - t0_ns) * 1e-9
+        rss.append((now_s, rss_mb()))
+        while now_s >= next_edge[0] * 60 and next_edge[0] <= minutes + 1e-9:
+            a = next_edge[0] - seg_min
+            row = segment_row(a, next_edge[0], (np.frombuffer(t_rows, np.int64) - t0_ns) * 1e-9,
+                              np.frombuffer(stamps, np.float64), np.asarray(rss))
+            if row:
+                print(row + f"   (load {os.getloadavg()[0]:.1f})", flush=True)
+            next_edge[0] += seg_min
 
     conf = pl.PipelineConf(progress_every_s=10.0)
     wall0 = time.perf_counter()
     doc = pl.run(conf, pl.RunInputs(pack, flight, out), progress=progress)
     wall = time.perf_counter() - wall0
-    rss.append(((t_rows[-1] - t0_ns) * 1e-9, rss_mb()))
+    t = (np.frombuffer(t_rows, np.int64) - t0_ns) * 1e-9
+    rss.append((float(t[-1]), rss_mb()))
     pl.TrajectoryWriter = real  # type: ignore[misc]
-    return {"doc": doc, "wall": wall, "stamps": np.asarray(stamps), "t": (np.asarray(t_rows) - t0_ns) * 1e-9,
+    return {"doc": doc, "wall": wall, "stamps": np.frombuffer(stamps, np.float64).copy(), "t": t,
             "rss": np.asarray(rss)}
 
 
@@ -96,34 +140,46 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dir", type=Path, default=Path("/tmp/foundloc-longflight"))
     ap.add_argument("--segment-min", type=float, default=10.0)
     ap.add_argument("--quick", action="store_true", help="a 5-minute flight")
+    ap.add_argument("--render-only", action="store_true", help="simulate (and cache) the flight, run nothing")
+    ap.add_argument("--flight", type=Path, default=None,
+                    help="run this flight folder over DIR/map.fpack instead (e.g. the first part of one)")
     args = ap.parse_args(argv)
     minutes = 5.0 if args.quick else args.minutes
     seg_min = min(args.segment_min, minutes / 3)
-    pack, flight = make_world(args.dir, minutes, args.width, args.height, args.rate, args.workers)
-    r = run_long(pack, flight, args.dir / f"run-{minutes:g}min")
+    if args.flight is not None:
+        from runtime.flight import Flight
+
+        pack, flight = args.dir / "map.fpack", args.flight
+        ft = Flight.open(flight).frame_t_ns
+        minutes = min(minutes, (int(ft[-1]) - int(ft[0])) * 1e-9 / 60)
+    else:
+        pack, flight = make_world(args.dir, minutes, args.width, args.height, args.rate, args.workers)
+    if args.render_only:
+        print(f"pack {pack}\nflight {flight}")
+        return 0
+    print(f"\n## Long flight: {minutes:g} min at {args.rate:g} Hz, {args.width}x{args.height} px (rows as they "
+          "complete)\n", flush=True)
+    r = run_long(pack, flight, args.dir / f"run-{minutes:g}min", seg_min, minutes)
     t, stamps, rss = r["t"], r["stamps"], r["rss"]
-    dt = np.diff(stamps, prepend=stamps[0]) * 1e3
     print(f"\n## Long flight: {minutes:g} min at {args.rate:g} Hz, {args.width}x{args.height} px, {len(t)} frames\n")
     print(f"wall {r['wall']:.0f} s, real-time factor {t[-1] / r['wall']:.2f}, "
           f"first fix {r['doc'].get('first_fix_s')}, counts {r['doc'].get('counts', {}).get('trusted_alignments')} "
-          "trusted alignments\n")
-    print("| segment [min] | frames | frame time p50 [ms] | p99 [ms] | max [ms] | real-time factor | RSS at end [MB] |")
-    print("|---|---|---|---|---|---|---|")
+          f"trusted alignments, load average {os.getloadavg()[0]:.1f}\n")
+    print(HEADER)
     edges = np.arange(0.0, minutes + 1e-9, seg_min)
     for a, b in zip(edges[:-1], edges[1:], strict=True):
-        m = (t >= a * 60) & (t < b * 60)
-        if m.sum() < 2:
-            continue
-        seg = dt[m][1:]
-        span = stamps[m][-1] - stamps[m][0]
-        rtf = (t[m][-1] - t[m][0]) / span if span > 0 else float("nan")
-        r_end = rss[rss[:, 0] <= b * 60][-1, 1]
-        print(f"| {a:g}-{b:g} | {int(m.sum())} | {np.percentile(seg, 50):.1f} | {np.percentile(seg, 99):.1f} | "
-              f"{seg.max():.0f} | {rtf:.2f} | {r_end:.0f} |")
+        row = segment_row(float(a), float(b), t, stamps, rss)
+        if row:
+            print(row)
     late = rss[rss[:, 0] >= 0.2 * t[-1]]
     slope = np.polyfit(late[:, 0] / 60, late[:, 1], 1)[0] if len(late) > 2 else float("nan")
     print(f"\nRSS: start {rss[0, 1]:.0f} MB, after 20 % of the flight {late[0, 1]:.0f} MB, end {rss[-1, 1]:.0f} MB, "
           f"slope over the last 80 % {slope:.2f} MB/min")
+    np.savetxt(args.dir / f"rss-{minutes:g}min.txt", rss, header="flight_s rss_mb", fmt="%.1f")
+    fl = r["doc"].get("timings", {}).get("frame_latency", {})
+    if fl:
+        print(f"pipeline frame latency (frame read -> row written), whole flight: p50 {fl.get('p50_ms', 0):.1f} ms, "
+              f"p99 {fl.get('p99_ms', 0):.1f} ms, max {fl.get('max_ms', 0):.0f} ms")
     return 0
 
 

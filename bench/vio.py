@@ -27,6 +27,12 @@ one thread), image decoding and rendering excluded.
     python bench/vio.py --quick
     python bench/vio.py --flights /path/flight1 /path/flight2
     python bench/vio.py --no-synthetic --sim-matrix --duration 45 --seeds 1
+    # the issue's matrix (4 routes x 12 conditions over 3 seeds, 1 km, 50-100 m; with / without rangefinder);
+    # 12 Hz keeps rendering and scoring to about 12 flights x 2 modes x 90 s of CPU (see _sim_matrix)
+    nice -n 5 python bench/vio.py --no-synthetic --sim-matrix --sim-rate-hz 12 --modes range baro \
+        --save-rows /tmp/vio-rows.jsonl
+    python bench/vio.py --no-synthetic --load-rows /tmp/vio-rows.jsonl   # the table again, from saved rows
+    python bench/vio.py --imu-consistency FLIGHT ...   # IMU error vs its sensor.yaml model (needs truth)
 """
 
 from __future__ import annotations
@@ -140,8 +146,13 @@ SIM_CONDITIONS = [
 ]
 
 
-def _sim_matrix(root: Path, patterns: list[str] | None, seeds: int, duration: float) -> list[Path]:
-    """Simulated flights of the matrix, generated once into ``root`` (the simulator is idempotent)."""
+def _sim_matrix(root: Path, patterns: list[str] | None, seeds: int, duration: float,
+                rate_hz: float = 24.0) -> list[Path]:
+    """Simulated flights of the matrix, generated once into ``root`` (the simulator is idempotent).
+
+    ``rate_hz`` is the camera rate (640x512 either way). A lower rate than the product's 24 Hz makes the
+    matrix cheaper without flattering it: keyframes are chosen by parallax (so the backend sees the same
+    keyframes), the IMU stays at 200 Hz, and the frontend tracks twice the image motion per frame."""
     from mapbuild.simulate import run as simulate
     from mapbuild.synthmap import SynthMapConf
     from mapbuild.synthmap import run as synth_map
@@ -151,14 +162,75 @@ def _sim_matrix(root: Path, patterns: list[str] | None, seeds: int, duration: fl
     if not ortho.exists():
         synth_map(SynthMapConf(size_m=1200, gsd=0.5, seed=1), ortho)
     out = []
-    for i, pattern in enumerate(patterns or ["eight", "rectangle", "lawnmower", "random"]):
-        for seed in range(seeds):
+    # seed-major: an interrupted run has every route at least once
+    for seed in range(seeds):
+        for i, pattern in enumerate(patterns or ["eight", "rectangle", "lawnmower", "random"]):
             cond, alt = SIM_CONDITIONS[(i + 4 * seed) % len(SIM_CONDITIONS)]
             name = f"{pattern}_{'_'.join(cond.values())}_{int(alt)}m_s{seed}_{int(duration)}s"
+            if rate_hz != 24.0:
+                name += f"_{rate_hz:g}hz"
             conf = {"trajectory": {"pattern": pattern, "altitude_m": alt, "speed_mps": 10.0, "duration_s": duration},
-                    "appearance": cond, "camera": {"image_format": "jpg"}, "seed": seed}
+                    "appearance": cond, "camera": {"image_format": "jpg", "rate_hz": rate_hz}, "seed": seed}
             print(f"  simulating {name} (cached)", flush=True)
             out.append(simulate(conf, ortho, root / name))
+    return out
+
+
+def imu_consistency(path: Path, intervals: tuple[float, ...] = (0.1, 0.3, 1.0)) -> list[dict[str, Any]]:
+    """How far the flight's IMU error exceeds its ``sensor.yaml`` noise model, measured against the ground
+    truth: over back-to-back intervals, the IMU is preintegrated as the estimator does it
+    (``ImuBuffer.integrate``, truth biases removed) from the true state and compared with the true state at
+    the end; the
+    RMS rotation and velocity errors are divided by the model's predicted sigmas (1 = consistent).
+
+    This is the measurement behind ``ImuConf.noise_inflation`` and the ``min_*`` floors
+    (``conf_for_flight``): run it on flights with truth from the target airframe."""
+    import gtsam
+
+    from runtime.flight import Flight
+    from runtime.vio.conf import ImuConf
+    from runtime.vio.imu import ImuBuffer, preintegration_params
+
+    fl = Flight.open(path)
+    gt, imu, n = fl.groundtruth, fl.imu, fl.imu.noise
+    if gt is None:
+        raise SystemExit(f"{path}: no state_groundtruth_estimate0, cannot measure the IMU error")
+    R_bi = np.asarray(imu.T_body_imu, float)[:3, :3]
+    gyro, acc = imu.gyro @ R_bi.T, imu.accel @ R_bi.T
+    t_gt = np.asarray(gt.t_ns)
+    p = preintegration_params(ImuConf(gyro_noise=n.gyroscope_noise_density, acc_noise=n.accelerometer_noise_density,
+                                      gyro_walk=n.gyroscope_random_walk, acc_walk=n.accelerometer_random_walk,
+                                      integration_sigma=1e-8))
+
+    def nav(i: int) -> Any:
+        w, x, y, z = gt.q_wxyz[i]
+        return gtsam.NavState(gtsam.Pose3(gtsam.Rot3.Quaternion(w, x, y, z), gt.p_enu[i]), gt.v_enu[i])
+
+    buf = ImuBuffer(max_age_s=1e9)
+    for k in range(len(imu.t_ns)):
+        buf.add(int(imu.t_ns[k]), gyro[k], acc[k])
+    out = []
+    for dt in intervals:
+        step = max(int(round(dt * imu.rate_hz)), 1)
+        er, ev, cr, cv = [], [], [], []
+        for s in range(int(imu.rate_hz), len(imu.t_ns) - step - 1, step):
+            i0, i1 = (int(np.clip(np.searchsorted(t_gt, imu.t_ns[k]), 0, len(t_gt) - 1)) for k in (s, s + step))
+            if t_gt[i0] != imu.t_ns[s] or t_gt[i1] != imu.t_ns[s + step]:
+                continue  # the truth is not sampled at the IMU times: no exact comparison
+            b = gtsam.imuBias.ConstantBias(R_bi @ gt.b_accel[i0], R_bi @ gt.b_gyro[i0])
+            pim = gtsam.PreintegratedImuMeasurements(p, b)
+            buf.integrate(pim, int(imu.t_ns[s]), int(imu.t_ns[s + step]))
+            e = nav(i1).localCoordinates(pim.predict(nav(i0), b))
+            C = np.diag(np.asarray(pim.preintMeasCov()))
+            er.append(e[:3])
+            ev.append(e[6:])
+            cr.append(C[:3].mean())
+            cv.append(C[6:].mean())
+        if not er:
+            continue
+        rr, rv = float(np.sqrt(np.mean(np.square(er)))), float(np.sqrt(np.mean(np.square(ev))))
+        out.append({"flight": path.name, "interval_s": dt, "rot_err_rad": rr, "rot_ratio": rr / math.sqrt(np.mean(cr)),
+                    "vel_err_mps": rv, "vel_ratio": rv / math.sqrt(np.mean(cv)), "n": len(er)})
     return out
 
 
@@ -221,8 +293,28 @@ def main(argv: list[str] | None = None) -> int:
                     help="simulate (cached) and score the route x condition matrix")
     ap.add_argument("--sim-dir", type=Path, default=Path("/tmp/foundloc-bench-vio"), help="cache of simulated flights")
     ap.add_argument("--patterns", nargs="+", default=None, help="sim-matrix routes (eight rectangle lawnmower random)")
+    ap.add_argument("--sim-rate-hz", type=float, default=24.0,
+                    help="sim-matrix camera rate (640x512 either way; see _sim_matrix for why 12 Hz does not flatter)")
+    ap.add_argument("--save-rows", type=Path, default=None, help="append each scored run to this JSON-lines file")
+    ap.add_argument("--load-rows", nargs="*", type=Path, default=[],
+                    help="JSON-lines files of earlier runs (--save-rows) to print in the same table")
+    ap.add_argument("--imu-consistency", nargs="+", type=Path, default=[],
+                    help="measure how far each flight's IMU error exceeds its sensor.yaml model (needs truth)")
     args = ap.parse_args(argv)
+    if args.imu_consistency:
+        print("IMU error / sensor.yaml model sigma (1 = consistent), preintegrated from the true state")
+        print(f"{'flight':>40} | {'dt_s':>5} | {'rot_err':>9} | {'x model':>7} | {'vel_err':>9} | {'x model':>7}")
+        for path in args.imu_consistency:
+            for r in imu_consistency(path):
+                print(f"{r['flight']:>40} | {r['interval_s']:>5.2f} | {r['rot_err_rad']:>9.2e} | "
+                      f"{r['rot_ratio']:>7.1f} | {r['vel_err_mps']:>9.2e} | {r['vel_ratio']:>7.1f}")
+        return 0
     rows: list[dict[str, Any]] = []
+    for f in args.load_rows:
+        import json
+
+        rows += [{k: (math.inf if v is None else v) for k, v in json.loads(line).items()}  # inf was saved as null
+                 for line in f.read_text().splitlines() if line.strip()]
     if not args.no_synthetic:
         quick = args.quick
         duration = args.duration or (40.0 if quick else 100.0)
@@ -246,7 +338,8 @@ def main(argv: list[str] | None = None) -> int:
                         print(f"  {row['flight']} {mode}: drift {row['drift_pct']:.2f} %", flush=True)
     flights = list(args.flights)
     if args.sim_matrix:
-        flights += _sim_matrix(args.sim_dir, args.patterns, args.seeds or 3, args.duration or 100.0)
+        flights += _sim_matrix(args.sim_dir, args.patterns, args.seeds or 3, args.duration or 100.0,
+                               args.sim_rate_hz)
     for path in flights:
         from runtime.flight import Flight
 
@@ -258,6 +351,12 @@ def main(argv: list[str] | None = None) -> int:
                             _flight_truth(fl))
             row.update(flight=path.name, mode=mode)
             rows.append(row)
+            if args.save_rows is not None:
+                import json
+
+                with args.save_rows.open("a") as f:
+                    f.write(json.dumps({k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                                        for k, v in row.items()}) + "\n")
             print(f"  {path.name} {mode}: drift {row['drift_pct']:.2f} %, resets {row['resets']}, "
                   f"init {row['init_s']:.1f} s", flush=True)
     if rows:

@@ -19,6 +19,14 @@ PacksOpt = Annotated[
 OutOpt = Annotated[Path, typer.Option("--out", "-o", help="Output path.")]
 OverwriteOpt = Annotated[bool, typer.Option("--overwrite", help="Redo work already written instead of skipping it.")]
 SeedOpt = Annotated[int, typer.Option("--seed", help="Random seed (results are deterministic per seed).")]
+OnnxOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--onnx",
+        help="Describe images with this ONNX model (run by onnxruntime instead of torch) from `mapbuild export-onnx`; "
+        "it must be the pack's own extractor.",
+    ),
+]
 
 
 def one_line(exc: BaseException) -> str:

@@ -218,6 +218,10 @@ def test_registration_yaw_sign_convention() -> None:
 
 # --- 4. --bag ---------------------------------------------------------------------------------------------------
 def test_run_on_a_ros2_bag_equals_the_run_on_its_flight(world: dict[str, Path], kidnapped: tuple[Path, Any]) -> None:
+    """``foundloc run --bag`` streams the bag (nothing converted) and localizes as on the flight it was written
+    from; the bag's NavSatFix truth goes to OUT/truth, which ``foundloc eval OUT`` scores against."""
+    import yaml
+
     from runtime.sources import Stream, open_source
     from runtime.sources.bagwrite import BagFormat, ImageEncoding, write_bag
 
@@ -228,27 +232,36 @@ def test_run_on_a_ros2_bag_equals_the_run_on_its_flight(world: dict[str, Path], 
         camera = src.camera
     bag = write_bag(world["dir"] / "flight_bag", samples, topics, fmt=BagFormat.ROS2_MCAP,
                     image_encoding=ImageEncoding.RGB8, camera=camera)
+    # a bag carries no IMU calibration: the flight's noise densities and accelerometer-bias calibration
+    imu_yaml = world["dir"] / "bag_imu.yaml"
+    y = yaml.safe_load((world["flight"] / "mav0" / "imu0" / "sensor.yaml").read_text())
+    bias = (yaml.safe_load((world["flight"] / "flight.yaml").read_text()).get("imu_biases") or {}).get(
+        "accel_const_mps2")
+    if bias is not None:
+        y["accelerometer_bias"] = bias
+    imu_yaml.write_text(yaml.safe_dump(y))
     out = world["dir"] / "bag_run"
     args = ["--pack", world["pack_a"], "--bag", bag, "--image-topic", "/cam/image_raw", "--imu-topic", "/imu",
             "--range-topic", "/range", "--baro-topic", "/baro", "--heading-topic", "/hdg", "--gnss-topic", "/fix",
-            "--out", out, "--max-frames", 60, "--sync-vpr", "--quiet"]
+            "--imu-yaml", imu_yaml, "--out", out, "--max-frames", 60, "--sync-vpr", "--quiet"]
     res = _run(*args)
     assert res.exit_code == 0, res.output
     doc = _doc(out)
-    assert doc["bag"]["path"] == str(bag) and doc["bag"]["converted"] and (out / "flight" / "flight.yaml").is_file()
-    assert doc["flight"]["path"] == str(out / "flight") and doc["counts"]["frames"] == 60
+    assert doc["bag"]["path"] == str(bag) and doc["bag"]["streamed"] and doc["source"]["kind"] == "bag"
+    assert not (out / "flight").exists()  # streamed, not converted
+    assert doc["flight"]["path"] == str(out / "truth") and doc["counts"]["frames"] == 60
     ref = world["dir"] / "bag_ref"
     res = _run("--pack", world["pack_a"], "--flight", world["flight"], "--out", ref, "--max-frames", 60,
                "--sync-vpr", "--quiet")
     assert res.exit_code == 0, res.output
     a, b = read_trajectory(out / "trajectory.csv"), read_trajectory(ref / "trajectory.csv")
     assert np.array_equal(a.t_ns, b.t_ns) and a.status == b.status and np.allclose(a.en, b.en, atol=1e-3)
-    ev = CliRunner().invoke(app, ["eval", str(out), "--flight", str(out / "flight"), "--no-plots"])
+    ev = CliRunner().invoke(app, ["eval", str(out), "--no-plots"])
     assert ev.exit_code == 0, ev.output  # the bag's NavSatFix became the ground truth
     i = args.index("--max-frames")
-    res = _run(*args[:i], "--max-frames", 40, "--quiet")  # another configuration reuses the converted flight
+    res = _run(*args[:i], "--max-frames", 40, "--quiet")  # another configuration streams the bag again
     assert res.exit_code == 0, res.output
-    assert not _doc(out)["bag"]["converted"] and _doc(out)["counts"]["frames"] == 40
+    assert _doc(out)["counts"]["frames"] == 40
 
 
 def test_bag_options_errors(world: dict[str, Path]) -> None:

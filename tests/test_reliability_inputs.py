@@ -241,7 +241,8 @@ def test_groundtruth_without_origin_reads_like_stock_euroc(world: dict[str, Path
     assert_clean_error(run(world, flight, tmp_path / "o2", "--baseline", "vio-ip", frames=40), "sensor.yaml", "origin")
     # no sensor.yaml at all, as in some EuRoC copies: still readable
     sy.unlink()
-    assert Flight.open(flight).groundtruth.origin is None
+    gt = Flight.open(flight).groundtruth
+    assert gt is not None and gt.origin is None
 
 
 def test_timestamp_jump_is_dead_reckoned_with_finite_output(world: dict[str, Path], tmp_path: Path) -> None:
@@ -329,3 +330,25 @@ def test_convert_refuses_a_corrupt_bag(tmp_path: Path) -> None:
     bag.write_bytes(b"")
     assert_clean_error(foundloc("convert", bag, "--out", tmp_path / "fl", "--image-topic", "/c", "--imu-topic", "/i"),
                        "flight.bag")
+
+
+def test_eval_of_a_never_fixed_run_says_so_without_nan(world: dict[str, Path], tmp_path: Path) -> None:
+    """12 frames are too few for a fix: the table reads n/a (not nan), a line says the run never fixed, the
+    exit status is 0 (a result, not an error) and eval.json has nulls; --many with it still plots."""
+    outs = []
+    for name in ("a", "b"):
+        out = tmp_path / name
+        r = run(world, world["flight"], out)
+        assert r.exit_code == 0, r.output
+        outs.append(out)
+    r = foundloc("eval", outs[0], "--flight", world["flight"])
+    assert r.exit_code == 0, r.output
+    assert "nan" not in r.output.lower() and "| n/a | n/a | n/a | n/a | n/a | n/a |" in r.output
+    assert "a: never fixed" in r.output and "dead-reckoning error over all rows: mean" in r.output
+    ev = json.loads((outs[0] / "eval.json").read_text())
+    assert ev["fixed"] is False and ev["ate"]["mean"] is None and ev["ate"]["n"] == 0
+    assert ev["time_to_first_fix_s"] is None and ev["ate_all"]["n"] > 0
+    assert (outs[0] / "trajectory.png").stat().st_size > 0
+    r = foundloc("eval", *outs, "--many", "--no-plots", "--box", tmp_path / "box.png")
+    assert r.exit_code == 0, r.output
+    assert "nan" not in r.output.lower() and r.output.count("never fixed") == 2 and (tmp_path / "box.png").is_file()

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from runtime.errors import FoundlocError
 from runtime.localize.alignment import AlignConf, align_window, procrustes_yaw
-from runtime.localize.ekf import EkfConf, PositionEkf
+from runtime.localize.ekf import EkfConf, PositionEkf, blind_std
 
 FAST = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow,
                                                                        HealthCheck.function_scoped_fixture])
@@ -129,6 +129,33 @@ def test_ekf_gate_rejects_outliers_and_accepts_consistent_fixes(x: float, y: flo
     near = np.array([x, y]) + 1.0 * s_tot * np.array([math.cos(ang), math.sin(ang)])
     r = ekf.update(near, P.copy())
     assert r.accepted
+
+
+@FAST
+@given(p_own=st.floats(0.01, 1e4), common=st.floats(0.0, 1e4), r=st.floats(0.01, 1e4), ze=finite, zn=finite)
+def test_ekf_update_keeps_the_shared_drift(p_own: float, common: float, r: float, ze: float, zn: float) -> None:
+    """Drift shared by the state and the observation (``common_var``) is not reduced by the update: the
+    posterior is the update of the rest plus that variance; with none it is the plain Kalman update."""
+    a = PositionEkf(np.zeros(2), (p_own + common) * np.eye(2))
+    b = PositionEkf(np.zeros(2), p_own * np.eye(2))
+    z = np.array([ze, zn]) * 1e-3
+    ra = a.update(z, r * np.eye(2), gated=False, common_var=common)
+    rb = b.update(z, r * np.eye(2), gated=False)
+    assert ra.accepted and rb.accepted and is_psd_symmetric(a.P)
+    assert np.allclose(a.x, b.x, rtol=1e-6, atol=1e-9)
+    assert np.allclose(a.P, b.P + common * np.eye(2), rtol=1e-6, atol=1e-6 * (1 + common))
+    assert np.linalg.eigvalsh(a.P).min() >= 0.999 * common  # the shared part stays
+    c = PositionEkf(np.zeros(2), p_own * np.eye(2))
+    c.update(z, r * np.eye(2), gated=False, common_var=10 * p_own + 1.0)  # more than P holds: clipped, finite
+    assert is_psd_symmetric(c.P) and np.all(np.isfinite(c.x))
+
+
+@FAST
+@given(t1=st.floats(0.0, 600.0), dt=st.floats(0.0, 600.0), h1=st.floats(0.0, 1e3), dh=st.floats(0.0, 1e3),
+       sv=st.floats(0.0, 5.0), sa=st.floats(0.0, 5.0))
+def test_blind_std_never_decreases(t1: float, dt: float, h1: float, dh: float, sv: float, sa: float) -> None:
+    a, b = blind_std(t1, sv, sa, h1), blind_std(t1 + dt, sv, sa, h1 + dh)
+    assert math.isfinite(a) and 0.0 <= a <= b
 
 
 def test_ekf_is_consistent_on_simulated_data() -> None:

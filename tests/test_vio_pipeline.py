@@ -44,15 +44,23 @@ def _fly(texture, events, conf, traj, tamper=None):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("with_range", [True, False])
-def test_drift_on_short_flight(texture, with_range):
+@pytest.mark.parametrize(("with_range", "preset"), [(True, "realtime"), (False, "default")])
+def test_drift_on_short_flight(texture, with_range, preset):
     """10 s, ~50 m of figure-eight at 50 m with a noisy IMU (hover start)."""
     tex, gsd = texture
     traj, _, events = flight_events(tex, gsd, duration_s=10.0, with_range=with_range, seed=3)
-    conf = make_conf("default", {"use_range": with_range})
+    conf = make_conf(preset, {"use_range": with_range})
     vio, est, gt, statuses = _fly(texture, events, conf, traj)
     assert vio.stats.resets == 0
     assert statuses.count(VioStatus.TRACKING) > 0.6 * len(statuses)  # the first ~3 s initialise
+    window = vio.backend.smoother.getFactors()
+    largest = max(window.at(i).size() for i in range(window.size()) if window.at(i) is not None)
+    if preset == "realtime":
+        # landmarks leave the window with their oldest keyframe: the marginal prior stays on a few poses (a
+        # landmark outliving its keyframes made it a dense factor over ~160 landmarks, 300 ms per keyframe)
+        assert largest < 30
+    else:
+        assert largest >= 30  # LAST_SEEN keeps long tracks, whose marginal is the dense factor
     rep = drift(est, gt)
     assert rep.distance_m > 40
     assert rep.drift_pct < 1.0, rep
@@ -150,3 +158,54 @@ def test_starts_in_straight_cruise_with_a_barometer(texture):
     assert rep.distance_m > 40
     assert rep.drift_pct < 2.0, rep
     assert rep.scale_err_pct < 5.0, rep
+
+
+@pytest.mark.slow
+def test_straight_cruise_without_altitude_waits_for_excitation(texture):
+    """In motion from the first frame, exactly straight, level and at constant velocity, no rangefinder or
+    barometer: the IMU reads gravity only, so the scale is unobservable and the estimator must say so (stay
+    INITIALISING, no pose with a made-up scale) rather than track."""
+    tex, gsd = texture
+    traj, _, events = flight_events(tex, gsd, pattern=Pattern.STRAIGHT, duration_s=7.0, with_range=False,
+                                    hover_s=0.0, ramp_s=1e-3, t_start=1.0, seed=2, weave_m=0.0)
+    conf = make_conf("default", {"use_range": False, "use_baro": False})
+    vio, est, gt, statuses = _fly(texture, events, conf, traj)
+    assert len(statuses) == 7 * 24 and set(statuses) == {VioStatus.INITIALISING}
+    assert vio.stats.resets == 0 and len(est) == 0
+    assert vio._align is not None and len(vio._align.samples) > 24  # the flow alignment did run, and refused
+
+
+@pytest.mark.slow
+def test_accelerating_start_without_altitude_initialises_with_the_right_scale(texture):
+    """In motion and accelerating along a straight line (1.7 m/s^2), no rangefinder or barometer: the
+    flow-inertial alignment observes the height, hence the scale, and the estimator starts with it."""
+    tex, gsd = texture
+    traj, _, events = flight_events(tex, gsd, pattern=Pattern.STRAIGHT, duration_s=8.0, with_range=False,
+                                    hover_s=0.0, ramp_s=6.0, t_start=0.0, seed=2, weave_m=0.0)
+    conf = make_conf("default", {"use_range": False, "use_baro": False})
+    vio, est, gt, statuses = _fly(texture, events, conf, traj)
+    first = statuses.index(VioStatus.TRACKING)
+    assert first / 24.0 < 6.0  # measured 4.6 s: the alignment needs its excitation and 1.5 s of stability
+    assert vio.stats.resets == 0
+    rep = drift(est, gt)
+    assert rep.distance_m > 15
+    assert rep.drift_pct < 2.0, rep  # measured 0.31 %
+    assert rep.scale_err_pct < 1.5, rep  # measured 0.42 % (2.6 % before the alignment was solved in 1 / h0)
+
+
+@pytest.mark.slow
+def test_weakly_excited_start_without_altitude_never_tracks_a_wrong_scale(texture):
+    """In motion in a steady turn (0.8 m/s^2 centripetal), no rangefinder or barometer: over a few seconds the
+    turn barely tells the height from a tilt of gravity. Whatever the estimator does, a TRACKING estimate
+    must have the right scale (before the stability check it tracked from 9 s with a 70 % scale error)."""
+    tex, gsd = texture
+    traj, _, events = flight_events(tex, gsd, pattern=Pattern.CIRCLE, duration_s=10.0, with_range=False,
+                                    hover_s=0.0, ramp_s=1e-3, t_start=1.0, seed=2, weave_m=0.0)
+    conf = make_conf("default", {"use_range": False, "use_baro": False})
+    vio, est, gt, statuses = _fly(texture, events, conf, traj)
+    assert vio.stats.resets == 0
+    if VioStatus.TRACKING in statuses:
+        rep = drift(est, gt)
+        assert rep.scale_err_pct < 5.0, rep
+    else:
+        assert set(statuses) == {VioStatus.INITIALISING}

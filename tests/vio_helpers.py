@@ -29,14 +29,14 @@ def camera() -> PinholeRadTan:
 def flight_events(texture: np.ndarray, gsd: float, *, pattern: Pattern = Pattern.FIGURE8, duration_s: float = 20.0,
                   altitude: float = 50.0, seed: int = 0, with_range: bool = True, imu_noise: bool = True,
                   hover_s: float = 1.5, with_baro: bool = False, acc_bias: tuple[float, float, float] = (0, 0, 0),
-                  ramp_s: float = 3.0, t_start: float = 0.0):
+                  ramp_s: float = 3.0, t_start: float = 0.0, weave_m: float = 8.0):
     """Yield (kind, t_ns, payload) for a synthetic flight, and return (trajectory, renderer) first.
 
     ``t_start``: the sensors start that far into the trajectory (with ``hover_s=0`` and a tiny ``ramp_s``,
     a start in steady cruise)."""
     cam = camera()
     traj = make_trajectory(pattern, duration_s=t_start + duration_s + 1, altitude=altitude, hover_s=hover_s,
-                           ramp_s=ramp_s, seed=seed)
+                           ramp_s=ramp_s, seed=seed, weave_m=weave_m)
     rend = GroundRenderer(texture, gsd, cam)
     t_imu, g, acc = imu_samples(traj, 200.0, ImuNoise(acc_bias=acc_bias) if imu_noise else None, seed=seed)
     rng = np.random.default_rng(seed)

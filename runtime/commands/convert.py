@@ -60,8 +60,14 @@ def _imu_spec_from_yaml(path: Path, rate_hz: float) -> ImuSpec:
     if isinstance(T, dict):
         T = T.get("data")
     T_body_imu = np.eye(4) if T is None else np.asarray(T, dtype=float).reshape(4, 4)
+    bias = d.get("accelerometer_bias")  # an offline calibration the VIO's bias prior uses: carried over
+    try:
+        acc_bias = None if bias is None else tuple(float(v) for v in np.asarray(bias, float).reshape(3))
+    except (TypeError, ValueError):
+        raise FlightFormatError(path, f"accelerometer_bias {bias!r} is not three numbers (m/s^2)") from None
     return ImuSpec(rate_hz=float(d.get("rate_hz", rate_hz)), noise=noise,
-                   T_body_imu=tuple(tuple(r) for r in T_body_imu.tolist()))
+                   T_body_imu=tuple(tuple(r) for r in T_body_imu.tolist()),
+                   accelerometer_bias=acc_bias)  # type: ignore[arg-type]
 
 
 def write_flight(
@@ -145,7 +151,7 @@ def write_flight(
 
         t, v = cols(Stream.IMU)
         w.write_imu(t, v[:, :3], v[:, 3:], rate_hz=imu_spec.rate_hz, noise=imu_spec.noise,
-                    T_body_imu=imu_spec.T_body_imu_matrix)
+                    T_body_imu=imu_spec.T_body_imu_matrix, accelerometer_bias=imu_spec.accelerometer_bias)
         topics = (metadata or {}).get("topics", {})
         for stream, write in ((Stream.RANGE, w.write_range), (Stream.BARO, w.write_baro),
                               (Stream.HEADING, w.write_heading)):

@@ -3,6 +3,10 @@
 No alignment is applied (the output is in the world frame). Prints mean/SD/RMSE/median/max, time to first
 fix and fraction aligned; writes ``OUT/eval.json``, ``OUT/trajectory.png`` and ``OUT/error.png``.
 ``--many`` takes several run folders (each run.json names its flight) and writes a box plot.
+
+A run that never got a fix has no ATE: its table cells read ``n/a``, a line under the table says so (with
+the dead-reckoning error over all rows), ``eval.json`` has ``"fixed": false`` and nulls. That is a result,
+not an error: the exit status is 0 (2 only for bad arguments or unreadable run outputs).
 """
 
 from __future__ import annotations
@@ -58,7 +62,7 @@ def evaluate_run(out: Path, flight: Path | None = None, pack_path: Path | None =
     t_truth, en_truth, src = truth_in_pack(flight, pack)
     ev = evaluate(traj.t_ns, traj.en, traj.status, t_truth, en_truth, traj.std)
     res = {"run": str(out), "flight": str(flight), "truth": src, "method": doc.get("config", {}).get("baseline"),
-           **ev.to_dict()}
+           "fixed": ev.ate.n > 0, **ev.to_dict()}
     (out / "eval.json").write_text(json.dumps(_finite(res), indent=2) + "\n", encoding="utf-8")
     if plots:
         from runtime.eval.plots import plot_error, plot_trajectory
@@ -66,7 +70,7 @@ def evaluate_run(out: Path, flight: Path | None = None, pack_path: Path | None =
         img, (a, _b, c, _d, e, f) = pack.preview()
         extent = (c, c + a * img.shape[1], f + e * img.shape[0], f)
         plot_trajectory(out / "trajectory.png", traj.en, traj.status, en_truth, img, extent,
-                        title=f"{flight.name}: mean ATE {ev.ate.mean:.1f} m")
+                        title=f"{flight.name}: mean ATE {_num(ev.ate.mean, '.1f', ' m')}")
         plot_error(out / "error.png", (traj.t_ns - traj.t_ns[0]) * 1e-9, ev.errors, traj.status,
                    title=f"{flight.name}: absolute error")
     return RunEval(out, flight, ev, src)
@@ -90,13 +94,25 @@ def _run_doc(out: Path) -> dict[str, Any]:
         raise FlightFormatError(p, f"invalid JSON: {exc}") from None
 
 
+def _num(x: float, fmt: str, unit: str = "") -> str:
+    """A table cell: the number, or ``n/a`` when there is none (a never-fixed run has no ATE, not NaN)."""
+    return f"{x:{fmt}}{unit}" if np.isfinite(x) else "n/a"
+
+
 def table(rows: list[RunEval]) -> str:
     head = "| run | mean | SD | RMSE | median | max | first fix [s] | aligned |\n|---|---|---|---|---|---|---|---|"
     lines = [head]
     for r in rows:
         a = r.evaluation.ate
-        lines.append(f"| {r.out.name} | {a.mean:.2f} | {a.sd:.2f} | {a.rmse:.2f} | {a.median:.2f} | {a.max:.2f} | "
-                     f"{r.evaluation.time_to_first_fix_s:.1f} | {100 * r.evaluation.fraction_aligned:.0f} % |")
+        cells = [_num(v, ".2f") for v in (a.mean, a.sd, a.rmse, a.median, a.max)]
+        lines.append(f"| {r.out.name} | {' | '.join(cells)} | {_num(r.evaluation.time_to_first_fix_s, '.1f')} | "
+                     f"{100 * r.evaluation.fraction_aligned:.0f} % |")
+    for r in rows:
+        if r.evaluation.ate.n == 0:
+            al = r.evaluation.ate_all
+            lines.append(f"{r.out.name}: never fixed (no aligned row in {r.evaluation.duration_s:.1f} s), so no ATE; "
+                         f"dead-reckoning error over all rows: mean {_num(al.mean, '.1f', ' m')}, "
+                         f"max {_num(al.max, '.1f', ' m')}")
     return "\n".join(lines)
 
 

@@ -11,7 +11,7 @@ import numpy as np
 import typer
 
 from runtime.camera import PinholeRadTan
-from runtime.cli_common import PackOpt, error_boundary
+from runtime.cli_common import OnnxOpt, PackOpt, error_boundary
 from runtime.errors import ConfigError
 from runtime.features.extractor import Precision
 from runtime.vpr.prepare import ViewCentre
@@ -35,6 +35,7 @@ def run_query(
     k: int,
     precision: Precision | None = None,
     retriever: Retriever | None = None,
+    onnx: Path | None = None,
 ) -> dict[str, object]:
     if k < 1:
         raise ConfigError("-k", f"must be >= 1, got {k}")
@@ -46,6 +47,14 @@ def run_query(
             "--agl", "rescaling to the tile footprint needs the camera intrinsics", hint="pass --camera sensor.yaml too"
         )
     cam = PinholeRadTan.from_yaml(camera) if camera is not None else None
+    if onnx is not None and precision is not None:
+        raise ConfigError("--precision", "applies to the torch extractor, not to --onnx", hint="drop one of the two")
+    if retriever is None and onnx is not None:
+        from runtime.features.onnx_backend import open_for_pack
+        from runtime.pack import MapPack
+
+        opened = MapPack.open(pack)
+        retriever = Retriever.from_pack(opened, extractor=open_for_pack(onnx, opened))
     r = retriever or Retriever.from_pack(pack, precision=precision)
     res = r.query(read_rgb(image), camera=cam, heading_deg=heading, agl_m=agl, k=k, centre=ViewCentre.NADIR)
     return {
@@ -86,8 +95,8 @@ def query(
     ] = None,
     k: Annotated[int, typer.Option("-k", help="Number of tiles to return.")] = 10,
     precision: Annotated[Precision | None, typer.Option("--precision", help="ViT arithmetic: fp32 or bf16.")] = None,
+    onnx: OnnxOpt = None,
 ) -> None:
     """Retrieve the map tiles that look most like IMAGE (top-k, best first) and print them as JSON."""
-    typer.echo(
-        json.dumps(run_query(pack, image, heading=heading, agl=agl, camera=camera, k=k, precision=precision), indent=2)
-    )
+    res = run_query(pack, image, heading=heading, agl=agl, camera=camera, k=k, precision=precision, onnx=onnx)
+    typer.echo(json.dumps(res, indent=2))

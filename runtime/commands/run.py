@@ -5,10 +5,15 @@ rough ``--prior-lat/--prior-lon`` the pack covering it; otherwise (kidnapped) ea
 flight's first ``--probe-s`` seconds and the one whose alignment becomes trusted first (then: most
 consistent retrievals) is used. The choice and every probe's numbers go to ``run.json`` ("pack_selection").
 
-``--bag FILE --image-topic T --imu-topic T`` instead of ``--flight`` replays a ROS 1 / ROS 2 bag: it is
-converted once (:func:`runtime.commands.convert.convert`, skipped when already done) into ``OUT/flight``, the
-flight folder the run then reads (and ``foundloc eval OUT --flight OUT/flight`` evaluates against the bag's
-NavSatFix ground truth, when ``--gnss-topic`` is given).
+``--bag FILE --image-topic T --imu-topic T`` instead of ``--flight`` replays a ROS 1 / ROS 2 bag, streamed as it
+is read (no conversion; ``foundloc convert`` writes a flight folder when one is wanted). With ``--gnss-topic`` the
+bag's NavSatFix ground truth is written to ``OUT/truth`` (a flight folder with only ``gnss0``), which
+``foundloc eval OUT`` scores against.
+
+``--live-camera DEV --mavlink-in URL --camera sensor.yaml`` runs on the drone's sensors: a camera through OpenCV
+(index, ``/dev/videoN``, GStreamer pipeline, or a video file for bench tests) and the autopilot's IMU over MAVLink
+(:mod:`runtime.sources.live`). It runs until the camera ends, ``--max-frames`` / ``--max-duration-s``, or Ctrl-C
+/ SIGTERM, which finish the outputs (``run.json`` says ``interrupted``).
 
 Writes ``OUT/trajectory.csv``, ``OUT/trajectory.tum`` and ``OUT/run.json`` (../shared/docs/flight-format.md).
 A finished run with the same resolved configuration is not redone unless ``--overwrite``.
@@ -16,22 +21,48 @@ A finished run with the same resolved configuration is not redone unless ``--ove
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
-from collections.abc import Callable
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterator
 from dataclasses import replace
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
 
-from runtime.cli_common import OverwriteOpt, PacksOpt, error_boundary
+from runtime.cli_common import OnnxOpt, OverwriteOpt, PacksOpt, error_boundary
 from runtime.config import resolve, to_dict
 from runtime.errors import ConfigError
 from runtime.localize.fusion import Baseline
 from runtime.localize.pipeline import PipelineConf, RecordedOdometry, RunInputs
 from runtime.localize.pipeline import run as run_pipeline
-from runtime.output import RUN_JSON, TrajectoryRow
+from runtime.output import RUN_JSON, TRAJECTORY_CSV, TrajectoryRow
+from runtime.sources import SourceSpec
+
+
+@contextlib.contextmanager
+def _stop_on_sigterm(live: bool) -> Iterator[threading.Event | None]:
+    """On live sensors, SIGTERM (``systemctl stop``) ends the run at the next sample with the outputs
+    finished (the handler only sets a flag, so no write is cut in half); a second SIGTERM interrupts at once."""
+    if not live or threading.current_thread() is not threading.main_thread():
+        yield None
+        return
+    stop = threading.Event()
+
+    def handler(signum: int, frame: Any) -> None:
+        if stop.is_set():
+            raise KeyboardInterrupt
+        stop.set()
+
+    old = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield stop
+    finally:
+        signal.signal(signal.SIGTERM, old)
 
 
 def build_conf(
@@ -85,31 +116,40 @@ def _rank(s: dict[str, Any]) -> tuple[float, ...]:
 
 
 def choose_pack(
-    conf: PipelineConf, candidates: list[Path], flight: Path, out: Path, *, prior: tuple[float, float] | None,
-    covering: list[Path], probe_s: float, odometry: RecordedOdometry | None,
+    conf: PipelineConf, candidates: list[Path], flight: Path | SourceSpec, out: Path, *,
+    prior: tuple[float, float] | None, covering: list[Path], probe_s: float, odometry: RecordedOdometry | None,
     say: Callable[[str], None],
 ) -> tuple[Path, dict[str, Any]]:
-    """The pack to localize against, and the record of how it was chosen (for ``run.json``)."""
+    """The pack to localize against, and the record of how it was chosen (for ``run.json``). ``flight``: the
+    flight folder, or the source spec of a bag (probes replay its start) or of live sensors (cannot be probed)."""
+    spec = flight if isinstance(flight, SourceSpec) else SourceSpec(flight=flight)
     sel: dict[str, Any] = {"candidates": [str(p) for p in candidates],
                            "prior_lat_lon": list(prior) if prior else None}
     if covering:
         return covering[0], {**sel, "method": "prior", "chosen": str(covering[0])}
     if len(candidates) == 1:
         return candidates[0], {**sel, "method": "single", "chosen": str(candidates[0])}
-    from runtime.flight import Flight
+    if spec.live:
+        raise ConfigError("--packs", f"{len(candidates)} packs could cover the flight, and live sensors cannot "
+                          "replay its start once per pack", hint="give --prior-lat/--prior-lon, or --pack PACK")
+    if spec.flight is not None:
+        from runtime.flight import Flight
 
-    fl = Flight.open(flight)
-    t = fl.frame_t_ns
-    # replayed poses carry no VIO ground height: without a range finder every probe runs its own VIO, so
-    # that all packs see the same altitude source
-    reuse = fl.range is not None and len(fl.range.t_ns) > 0
-    n = int(sum(1 for x in t if (int(x) - int(t[0])) * 1e-9 <= probe_s))
-    probe_conf = replace(conf, max_frames=max(2, n), realtime=False)
+        fl = Flight.open(spec.flight)
+        t = fl.frame_t_ns
+        # replayed poses carry no VIO ground height: without a range finder every probe runs its own VIO, so
+        # that all packs see the same altitude source
+        reuse = fl.range is not None and len(fl.range.t_ns) > 0
+        n = int(sum(1 for x in t if (int(x) - int(t[0])) * 1e-9 <= probe_s))
+        probe_conf = replace(conf, max_frames=max(2, n), realtime=False)
+    else:  # a bag is streamed: its first probe_s seconds of camera time
+        reuse = spec.range_topic is not None
+        probe_conf = replace(conf, max_duration_s=probe_s, realtime=False)
     probes: list[dict[str, Any]] = []
     odo = odometry
     for i, p in enumerate(candidates):
         pout = out / "probe" / f"{i:02d}_{p.name}"
-        doc = run_pipeline(probe_conf, RunInputs(p, flight, pout, None), odometry=odo)
+        doc = run_pipeline(probe_conf, RunInputs(p, spec.flight, pout, None, source=spec), odometry=odo)
         if odo is None and reuse:  # the VIO runs once; the other packs replay its poses
             odo = RecordedOdometry(pout / "odometry.npz")
         s = {"pack": str(p), "pack_id": doc["pack"]["pack_id"], **_probe_score(doc, pout)}
@@ -137,12 +177,24 @@ def command(
     image_topic: Annotated[str | None, typer.Option("--image-topic", help="With --bag: camera topic.")] = None,
     imu_topic: Annotated[str | None, typer.Option("--imu-topic", help="With --bag: sensor_msgs/Imu topic.")] = None,
     camera: Annotated[Path | None, typer.Option(
-        "--camera", help="With --bag: camera sensor.yaml (default: the bag's camera_info).")] = None,
+        "--camera", help="With --bag: camera sensor.yaml (default: the bag's camera_info); with --live-camera: "
+                         "required.")] = None,
+    imu_yaml: Annotated[Path | None, typer.Option(
+        "--imu-yaml", help="With --bag or --live-camera: IMU sensor.yaml (Kalibr noise densities, T_BS, optional "
+        "accelerometer_bias calibration); a bag carries none (default: a consumer MEMS IMU).")] = None,
     range_topic: Annotated[str | None, typer.Option("--range-topic", help="With --bag: sensor_msgs/Range.")] = None,
     baro_topic: Annotated[str | None, typer.Option("--baro-topic", help="With --bag: FluidPressure.")] = None,
     heading_topic: Annotated[str | None, typer.Option("--heading-topic", help="With --bag: compass.")] = None,
     gnss_topic: Annotated[str | None, typer.Option(
         "--gnss-topic", help="With --bag: NavSatFix (ground truth for eval only).")] = None,
+    live_camera: Annotated[str | None, typer.Option(
+        "--live-camera", help="Live camera instead of --flight: index, /dev/videoN, GStreamer pipeline or video "
+                              "file (with --mavlink-in and --camera).")] = None,
+    mavlink_in: Annotated[str | None, typer.Option(
+        "--mavlink-in", help="With --live-camera: the autopilot's IMU/attitude link (e.g. udpin:0.0.0.0:14550, "
+                             "/dev/ttyAMA0:921600); may differ from --mavlink.")] = None,
+    max_duration_s: Annotated[float | None, typer.Option(
+        "--max-duration-s", help="Stop after this many seconds of camera time.")] = None,
     out: Annotated[Path | None, typer.Option(
         "--out", "-o", help="Output folder for trajectory.csv/.tum and run.json.")] = None,
     baseline: Annotated[Baseline, typer.Option("--baseline", help="Method (the paper's Table II rows).")] = (
@@ -170,18 +222,36 @@ def command(
         "--odometry", help="Replay the VIO poses (odometry.npz) of an earlier run of this flight.")] = None,
     overwrite: OverwriteOpt = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress lines.")] = False,
+    onnx: OnnxOpt = None,
 ) -> None:
     """Localize a flight in the map pack's frame (kidnapped start: no initial pose or heading)."""
     if out is None:
         raise ConfigError("--out", "missing", hint="give the output folder: --out OUT")
-    bag_opts = {"--image-topic": image_topic, "--imu-topic": imu_topic, "--camera": camera,
+    bag_opts = {"--image-topic": image_topic, "--imu-topic": imu_topic, "--camera": camera, "--imu-yaml": imu_yaml,
                 "--range-topic": range_topic, "--baro-topic": baro_topic, "--heading-topic": heading_topic,
                 "--gnss-topic": gnss_topic}
-    if flight is not None and bag is not None:
-        raise ConfigError("--flight/--bag", "give either --flight FLIGHT or --bag FILE, not both")
-    if flight is None and bag is None:
-        raise ConfigError("--flight", "missing", hint="give the recording (--flight FLIGHT) or a bag (--bag FILE)")
-    if bag is None:
+    given = [k for k, v in (("--flight", flight), ("--bag", bag), ("--live-camera", live_camera)) if v is not None]
+    if len(given) > 1:
+        raise ConfigError("/".join(given), f"give one sensor source, not {' and '.join(given)}",
+                          hint="--flight FLIGHT, --bag FILE, or --live-camera DEV --mavlink-in URL")
+    if not given:
+        raise ConfigError("--flight", "missing", hint="give the recording (--flight FLIGHT), a bag (--bag FILE) "
+                          "or live sensors (--live-camera DEV --mavlink-in URL --camera sensor.yaml)")
+    if live_camera is not None:
+        extra = [k for k, v in bag_opts.items() if v is not None and k not in ("--camera", "--imu-yaml")]
+        if extra:
+            raise ConfigError(extra[0], "only used with --bag", hint="drop it: live sensors have no topics")
+        if mavlink_in is None:
+            raise ConfigError("--mavlink-in", "required with --live-camera",
+                              hint="the autopilot's link for its IMU, e.g. udpin:0.0.0.0:14550")
+        if camera is None:
+            raise ConfigError("--camera", "required with --live-camera", hint="pass the camera's sensor.yaml")
+        if odometry is not None or retrievals is not None or baseline is Baseline.VIO_IP:
+            opt = "--odometry" if odometry is not None else "--retrievals" if retrievals is not None else "--baseline"
+            raise ConfigError(opt, "replays a recording; live sensors cannot use it", hint=f"drop {opt}")
+    elif mavlink_in is not None:
+        raise ConfigError("--mavlink-in", "only used with --live-camera", hint="drop it, or add --live-camera DEV")
+    elif bag is None:
         extra = [k for k, v in bag_opts.items() if v is not None]
         if extra:
             raise ConfigError(extra[0], "only used with --bag", hint="drop it, or replay a bag with --bag FILE")
@@ -209,8 +279,35 @@ def command(
     conf = build_conf(baseline, realtime=realtime, speed=speed, sync_vpr=sync_vpr, top_k=top_k,
                       keyframe_every_m=keyframe_every_m, keyframe_every_s=keyframe_every_s,
                       vio_preset=vio_preset, max_frames=max_frames)
+    if max_duration_s is not None:
+        if not max_duration_s > 0:
+            raise ConfigError("--max-duration-s", f"must be positive, got {max_duration_s}")
+        conf = replace(conf, max_duration_s=float(max_duration_s))
+    if onnx is not None:
+        if retrievals is not None or baseline is Baseline.VIO_IP:
+            raise ConfigError("--onnx", "describes keyframes for VPR, which this run does not do",
+                              hint="drop --onnx (or --retrievals / --baseline vio-ip)")
+        if not onnx.is_file():
+            raise ConfigError("--onnx", f"{onnx}: no such ONNX model", hint="write one with `mapbuild export-onnx`")
+        conf = replace(conf, onnx_model=str(onnx))  # checked against the pack's extractor when the pack opens
+    bag_meta: dict[str, Any] = {}
+    spec = SourceSpec(flight=flight)
+    if bag is not None:
+        from runtime.sources.bag import BagTopics
+
+        assert image_topic is not None and imu_topic is not None
+        topics = BagTopics(image_topic, imu_topic, range_topic, baro_topic, heading_topic, gnss_topic)
+        # streamed as it is read; the NavSatFix truth (if any) goes to OUT/truth for eval, never to the localizer
+        spec = SourceSpec(bag=bag, image_topic=image_topic, imu_topic=imu_topic, range_topic=range_topic,
+                          baro_topic=baro_topic, heading_topic=heading_topic, gnss_topic=gnss_topic, camera=camera,
+                          imu_yaml=imu_yaml, include_ground_truth=gnss_topic is not None)
+        bag_meta = {"bag": {"path": str(bag), "topics": {k.value: v for k, v in topics.by_stream().items()},
+                            "streamed": True}}
+    elif live_camera is not None:
+        spec = SourceSpec(camera_device=live_camera, mavlink=mavlink_in, camera=camera, imu_yaml=imu_yaml)
     done = out / RUN_JSON
-    if done.is_file() and not overwrite and mavlink is None:  # with an autopilot attached, always fly
+    # with an autopilot attached, or on live sensors, always fly
+    if done.is_file() and not overwrite and mavlink is None and live_camera is None:
         try:
             prev = json.loads(done.read_text(encoding="utf-8"))
         except json.JSONDecodeError:
@@ -218,31 +315,24 @@ def command(
         same_inputs = prev.get("retrievals") == (str(retrievals) if retrievals else None) and \
             prev.get("odometry_replay") == (str(odometry) if odometry else None) and \
             (prev.get("pack_selection") or {}).get("candidates") == [str(p) for p in candidates] and \
-            (prev.get("pack_selection") or {}).get("prior_lat_lon") == (list(prior) if prior else None)
+            (prev.get("pack_selection") or {}).get("prior_lat_lon") == (list(prior) if prior else None) and \
+            prev.get("source") == spec.describe()
         if prev.get("complete") and prev.get("config") == to_dict(conf) and same_inputs:
             typer.echo(f"{out}: already localized with this configuration (use --overwrite to redo)")
             return
     say = (lambda s: None) if quiet else (lambda s: typer.echo(s, err=True))
-    bag_meta: dict[str, Any] = {}
-    if bag is not None:
-        from runtime.commands.convert import convert
-        from runtime.sources.bag import BagTopics
-
-        assert image_topic is not None and imu_topic is not None
-        topics = BagTopics(image_topic, imu_topic, range_topic, baro_topic, heading_topic, gnss_topic)
-        say(f"foundloc run: converting {bag} into {out / 'flight'}")
-        res = convert(bag, out / "flight", topics, camera=camera, overwrite=overwrite)
-        flight = res.out
-        bag_meta = {"bag": {"path": str(bag), "topics": {k.value: v for k, v in topics.by_stream().items()},
-                            "flight": str(flight), "converted": not res.skipped, "counts": res.counts}}
-    assert flight is not None
+    if live_camera is not None and (out / TRAJECTORY_CSV).is_file() and not overwrite:
+        # a restart on the drone (systemd Restart=) must not truncate the trajectory flown so far
+        kept = out.with_name(f"{out.name}.{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}")
+        out.rename(kept)
+        typer.echo(f"foundloc run: the previous live run in {out} was kept as {kept}", err=True)
     odo = RecordedOdometry(odometry) if odometry is not None else None
-    chosen, selection = choose_pack(conf, candidates, flight, out, prior=prior, covering=covering, probe_s=probe_s,
-                                    odometry=odo, say=say)
+    chosen, selection = choose_pack(conf, candidates, flight if flight is not None else spec, out, prior=prior,
+                                    covering=covering, probe_s=probe_s, odometry=odo, say=say)
     if packs is not None:
         typer.echo(f"pack: {chosen.name} (chosen by {selection['method']} among {len(candidates)} in {packs})",
                    err=True)
-    say(f"foundloc run: {flight} on {chosen} ({baseline.value})")
+    say(f"foundloc run: {spec.path} on {chosen} ({baseline.value})")
     sinks: list[Callable[[TrajectoryRow], object]] = []
     link = None
     if mavlink is not None:
@@ -256,8 +346,9 @@ def command(
 
         sinks.append(to_autopilot)
     try:
-        doc = run_pipeline(conf, RunInputs(chosen, flight, out, retrievals), progress=say, odometry=odo, sinks=sinks,
-                           meta={"pack_selection": selection, **bag_meta})
+        with _stop_on_sigterm(spec.live) as stop:
+            doc = run_pipeline(conf, RunInputs(chosen, flight, out, retrievals, source=spec), progress=say,
+                               odometry=odo, sinks=sinks, meta={"pack_selection": selection, **bag_meta}, stop=stop)
     finally:
         if link is not None:
             link.close()

@@ -20,8 +20,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from runtime.errors import ConfigError, WeightsError
-from runtime.features.extractor import ExtractorConf, ViTExtractor, _resize
+from runtime.errors import ConfigError, ExtractorMismatchError, WeightsError
+from runtime.features.extractor import ExtractorConf, ViTExtractor, _resize, check_identity
 
 F32 = NDArray[np.float32]
 U8 = NDArray[np.uint8]
@@ -133,4 +133,19 @@ class OnnxExtractor:
         return self.extract_batch([image])[0]
 
 
-__all__ = ["META_KEY", "OnnxExtractor", "export_onnx"]
+def open_for_pack(path: str | Path, pack: Any, *, option: str = "--onnx", threads: int | None = None) -> OnnxExtractor:
+    """:class:`OnnxExtractor` for ``path``, refused (:class:`ExtractorMismatchError` naming ``option``) unless
+    it was exported from the extractor that described ``pack`` (a :class:`runtime.pack.MapPack`)."""
+    ex = OnnxExtractor(path, threads=threads)
+    dst = pack.require_stage("describe", hint="run `mapbuild describe PACK`")
+    try:
+        check_identity(dst["extractor"], ex.identity)
+    except ExtractorMismatchError as exc:
+        raise ExtractorMismatchError(
+            f"{option} {path}: the model is not the extractor that described {pack.path} ({exc.message})",
+            hint=f"export the pack's own extractor: mapbuild export-onnx MODEL.onnx --pack {pack.path}",
+        ) from None
+    return ex
+
+
+__all__ = ["META_KEY", "OnnxExtractor", "export_onnx", "open_for_pack"]

@@ -84,7 +84,9 @@ class FlightWriter:
 
     # --- IMU and scalar sensors -------------------------------------------------------------------------
     def write_imu(self, t_ns: ArrayLike, gyro: ArrayLike, accel: ArrayLike, *, rate_hz: float, noise: ImuNoise,
-                  T_body_imu: ArrayLike | None = None) -> None:
+                  T_body_imu: ArrayLike | None = None, accelerometer_bias: ArrayLike | None = None) -> None:
+        """``accelerometer_bias``: an offline calibration (m/s^2, IMU frame), written as the optional
+        ``accelerometer_bias`` key that :func:`runtime.vio.pipeline.flight_acc_bias` reads."""
         d = self.mav / ff.IMU
         d.mkdir(parents=True, exist_ok=True)
         y = {
@@ -95,6 +97,8 @@ class FlightWriter:
             "accelerometer_noise_density": noise.accelerometer_noise_density,
             "accelerometer_random_walk": noise.accelerometer_random_walk,
         }
+        if accelerometer_bias is not None:
+            y["accelerometer_bias"] = [float(v) for v in np.asarray(accelerometer_bias, float).reshape(3)]
         (d / ff.SENSOR_YAML).write_text(yaml.safe_dump(y, sort_keys=False))
         write_csv(d / ff.DATA_CSV, ff.IMU_COLUMNS, t_ns, np.hstack([np.asarray(gyro), np.asarray(accel)]))
 

@@ -12,11 +12,25 @@ kidnapped start and failure handling:
   disagreeing with the EKF (a wrong alignment, e.g. from a consistent false-positive cluster): the next
   trusted alignment re-anchors the filter and the status returns to ``aligned``.
 
+Time without visual tracking (``on_vio`` told the VIO is ``degraded``, ``reset`` or re-initialising, or an
+interval between frames over ``blind.max_frame_gap_s``; the pipeline's camera-gap rows carry their own IMU
+prediction uncertainty, ``runtime.localize.pipeline._Gap``): the odometry then runs on the IMU alone and its
+error grows with time (:func:`runtime.localize.ekf.blind_std`, plus any motion the odometry misses while it
+holds or restarts, or the VIO's own covariance growth when that is larger), so the reported covariance
+grows with it. The anchored corrector and late VPR observations cannot reduce that part (it is common to
+them and the state: ``common_var`` in :meth:`PositionEkf.update`); keyframes before the blind stretch weigh
+less in the next alignment, and leave the window beyond ``blind.window_drift_m``. The status stays
+``aligned`` (the alignment is not in doubt; the honest std says how far the position can be off, and
+consumers gate on it, e.g. the MAVLink output's ``max_horizontal_std_m``); gate rejections of observations
+captured without visual tracking (a black or blurred image) do not count towards ``lost``. Fixes resume as
+soon as VPR observations of trackable frames pass the (then wider) gate.
+
 The paper's baselines (Table II) are selected with :class:`Baseline`.
 """
 
 from __future__ import annotations
 
+import bisect
 import enum
 import math
 from collections import deque
@@ -26,9 +40,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from runtime.localize.alignment import AlignConf, Alignment, align_window
-from runtime.localize.ekf import Corrector, EkfConf, PositionEkf, shift_observation
+from runtime.localize.ekf import Corrector, EkfConf, PositionEkf, blind_std, shift_observation
 from runtime.localize.filtering import FilterConf, FilteredObservation, filter_candidates
-from runtime.types import FixStatus
+from runtime.types import FixStatus, VioStatus
 
 F64 = NDArray[np.float64]
 
@@ -40,6 +54,30 @@ class Baseline(enum.Enum):
     VPR_ONLY = "vpr-only"  # mean of the top-3 retrieved tile positions per keyframe
     NF = "nf"  # FoundLoc without DBSCAN filtering (top-1 candidate as the observation)
     FULL = "full"  # FoundLoc
+
+
+@dataclass(frozen=True)
+class BlindConf:
+    """Position error growth while the odometry has no visual tracking (:func:`runtime.localize.ekf.blind_std`).
+
+    Generic consumer-MEMS VIO values, not fitted to any flight, and the same model as the pipeline's
+    camera-gap rows (``PipelineConf.gap_velocity_sigma_mps`` / ``gap_accel_sigma_mps2``): the VIO's velocity
+    is good to about 0.3 m/s when tracking stops; what the IMU alone leaves unmodelled after the VIO's bias
+    and tilt estimates is about 0.05 m/s^2 (a 0.3 deg tilt error puts that much gravity into the horizontal).
+    A VIO that also reports its covariance (``cov_odom``) raises this when its own growth is larger."""
+
+    vel_sigma_mps: float = 0.3
+    acc_sigma_mps2: float = 0.05
+    max_frame_gap_s: float = 0.5  # a longer interval between two frames is time without vision
+    # An odometry step faster than this is a discontinuity (an estimator restarting from a placeholder pose),
+    # not motion: the position is held and the distance the drone flies meanwhile counts as error.
+    max_speed_mps: float = 60.0
+    history: int = 8192  # accrued-drift entries kept for late observations (bounded memory on long flights)
+    # A keyframe whose odometry drifted by more than this (std, accrued without vision) relative to the newest
+    # leaves the alignment window: the fit is unweighted and robust only to outliers beyond the inlier
+    # threshold, so a smaller step between the odometry before and after a blind stretch would bias it; the
+    # window refills from the keyframes after (the alignment in use stays until then).
+    window_drift_m: float = 3.0
 
 
 @dataclass(frozen=True)
@@ -59,6 +97,7 @@ class FusionConf:
     # see (VIO drift and timing between capture and fusion, tilt, relief). Without it the filter became
     # overconfident (NEES ~200) and gated out correct fixes on the e2e flight.
     registration_floor_m: float = 1.5
+    blind: BlindConf = field(default_factory=BlindConf)
 
 
 @dataclass(frozen=True)
@@ -87,6 +126,9 @@ class FusionCounts:
     trusted_alignments: int = 0
     reanchors: int = 0
     lost_events: int = 0
+    blind_frames: int = 0  # frames (and gap rows) without visual tracking
+    odometry_jumps: int = 0  # odometry steps over blind.max_speed_mps, held instead of applied
+    window_drops: int = 0  # keyframes dropped from the alignment window after a blind stretch
     updates: dict[str, int] = field(default_factory=lambda: {c.value: 0 for c in Corrector})
     rejections: dict[str, int] = field(default_factory=lambda: {c.value: 0 for c in Corrector})
 
@@ -117,38 +159,116 @@ class Fusion:
         self._p_last: F64 | None = None
         self._centre = np.asarray(map_centre, float)[:2]
         self._radius = float(map_radius_m)
-        self._guess: tuple[F64, F64, F64] | None = None  # (en, cov, p_odom at guess)
+        self._guess: tuple[F64, F64, F64, int] | None = None  # (en, cov, p_odom, capture time of the guess)
         self._rejections = 0
         self._streak_t0 = 0  # capture time of the first observation of the current rejection streak
         self._disagreements = 0
         self._initial_pose = initial_pose
         self._vpr_hold: tuple[F64, F64] | None = None
+        # Time without visual tracking (see the module docstring).
+        self._t_frame: int | None = None  # last on_vio frame
+        self._t_visual: int | None = None  # last frame with visual tracking
+        self._blind_var = 0.0  # variance accrued in the current blind period
+        self._held_m = 0.0
+        self._vio_var0: float | None = None
+        self._v_odom = np.zeros(2)  # odom velocity from tracked frames (distance flown while the odometry holds)
+        self._cum = 0.0  # blind variance accrued over the flight; _cum_hist its history, _cum_base before it
+        self._cum_hist: deque[tuple[int, float]] = deque(maxlen=max(int(conf.blind.history), 2))
+        self._cum_base = 0.0
+        self._blind_spans: deque[list[int]] = deque(maxlen=256)  # [start, end] capture-time spans, bounded
         if baseline is Baseline.VIO_IP and initial_pose is None:
             raise ValueError("the vio-ip baseline needs the initial pose")
 
     # --- frame path ---------------------------------------------------------------------------------
-    def on_vio(self, t_ns: int, p_odom: F64) -> FusedState:
-        """Propagate with the VIO position of a camera frame and return the fused state of that frame."""
+    def on_vio(self, t_ns: int, p_odom: F64, vio_status: VioStatus | None = None,
+               cov_odom: F64 | None = None) -> FusedState:
+        """Propagate with the VIO position of a camera frame and return the fused state of that frame.
+
+        ``vio_status`` (None: tracking) and ``cov_odom`` (the VIO's 6x6 ``[rotation, position]`` pose
+        covariance or its 3x3/2x2 position block; optional) say when the odometry runs without vision:
+        then the covariance grows with time (module docstring)."""
         p = np.asarray(p_odom, float)[:3]
         self.counts.frames += 1
+        vs = VioStatus.TRACKING if vio_status is None else VioStatus(vio_status)
+        dt = max((t_ns - self._t_frame) * 1e-9, 0.0) if self._t_frame is not None else 0.0
+        held = False  # an odometry jump: the position is held and the missed motion counts as error
         if self._p_last is None:
             self._p_last = p
             if self.baseline is Baseline.VIO_IP and self.ekf is None:
                 self._start_vio_ip(p)
+        elif float(np.linalg.norm(p[:2] - self._p_last[:2])) > self.conf.blind.max_speed_mps * max(dt, 0.05) + 1.0:
+            held, p = True, self._p_last
+            self.counts.odometry_jumps += 1
         d = p - self._p_last
         self._p_last = p
+        visual = vs is VioStatus.TRACKING and not held and dt <= self.conf.blind.max_frame_gap_s
+        if visual and dt > 0.0:
+            self._v_odom = 0.7 * self._v_odom + 0.3 * d[:2] / dt
+        # A resetting or re-initialising VIO reports placeholder covariances (1e2, 1e6), not its uncertainty.
+        vio_cov = cov_odom if vs in (VioStatus.TRACKING, VioStatus.DEGRADED) else None
+        inc = self._accrue_blind(t_ns, dt, visual, float(np.linalg.norm(d[:2])), vio_cov)
+        self._t_frame = t_ns
         if self.baseline is Baseline.VPR_ONLY:
             return self._vpr_only_state(t_ns)
         if self.ekf is not None and self.alignment is not None:
             self.ekf.propagate(d, self.alignment.yaw, self.alignment.cov[0, 0], self._q_d(d))
+            self.ekf.inflate(inc)
             return FusedState(t_ns, self.ekf.x.copy(), self.ekf.P.copy(), self.status, self.alignment.yaw)
         if self.ekf is not None:
             # Anchored before an odometry reset: the heading is unknown until re-aligned, so the position
             # is held with an uncertainty growing with the distance flown.
             step = float(np.linalg.norm(d[:2]))
             self.ekf.P = self.ekf.P + (step**2 + 2.0 * step * float(np.sqrt(self.ekf.P[0, 0]))) * np.eye(2)
+            self.ekf.inflate(inc)
             return FusedState(t_ns, self.ekf.x.copy(), self.ekf.P.copy(), self.status, None)
         return FusedState(t_ns, *self._dead_reckoning_guess(p), self.status, None)
+
+    # --- time without visual tracking ---------------------------------------------------------------------
+    def _accrue_blind(self, t_ns: int, dt: float, visual: bool, step_m: float, cov_odom: F64 | None) -> float:
+        """Variance to add for this frame (0 while tracked); bookkeeping of the blind drift history.
+
+        ``step_m``: the odometry's horizontal step this frame. Motion the odometry misses while blind (it
+        holds its pose through an IMU gap, or restarts from a placeholder) is the shortfall against the
+        last tracked speed, counted in full as error; an IMU-only step at that speed adds nothing there."""
+        vio_var = _horizontal_var(cov_odom)
+        if visual:
+            self._t_visual, self._blind_var, self._held_m, self._vio_var0 = t_ns, 0.0, 0.0, vio_var
+            return 0.0
+        if self._t_visual is None:  # not tracked yet: the start's uncertainty covers it
+            return 0.0
+        b = self.conf.blind
+        self.counts.blind_frames += 1
+        self._held_m += max(float(np.linalg.norm(self._v_odom)) * dt - step_m, 0.0)
+        var = blind_std((t_ns - self._t_visual) * 1e-9, b.vel_sigma_mps, b.acc_sigma_mps2, self._held_m) ** 2
+        if vio_var is not None and self._vio_var0 is not None:
+            var = max(var, vio_var - self._vio_var0)
+        inc = max(var - self._blind_var, 0.0)
+        self._blind_var += inc
+        span = self._blind_spans[-1] if self._blind_spans else None
+        if span is not None and span[1] >= self._t_visual:
+            span[1] = t_ns
+        else:
+            self._blind_spans.append([self._t_visual + 1, t_ns])
+        if inc > 0.0:
+            if len(self._cum_hist) == self._cum_hist.maxlen:
+                self._cum_base = self._cum_hist[0][1]
+            self._cum += inc
+            self._cum_hist.append((t_ns, self._cum))
+        return inc
+
+    def _cum_at(self, t_ns: int) -> float:
+        h = self._cum_hist
+        if not h or t_ns >= h[-1][0]:
+            return self._cum
+        i = bisect.bisect_right(h, t_ns, key=lambda e: e[0])
+        return h[i - 1][1] if i > 0 else self._cum_base
+
+    def blind_var_since(self, t_ns: int) -> float:
+        """Odometry drift variance (m^2, isotropic) accrued without visual tracking since ``t_ns``."""
+        return self._cum - self._cum_at(t_ns)
+
+    def _blind_at(self, t_ns: int) -> bool:
+        return any(a <= t_ns <= b for a, b in self._blind_spans)
 
     def _q_d(self, d: F64) -> F64:
         """Odometry increment covariance from a drift model (``drift_frac`` of the distance flown): the
@@ -160,9 +280,9 @@ class Fusion:
     def _dead_reckoning_guess(self, p: F64) -> tuple[F64, F64]:
         if self._guess is None:
             return self._centre.copy(), self._radius**2 * np.eye(2)
-        en, cov, p0 = self._guess
+        en, cov, p0, t0 = self._guess
         flown = float(np.linalg.norm(p[:2] - p0[:2]))
-        return en.copy(), cov + flown**2 * np.eye(2)
+        return en.copy(), cov + (flown**2 + self.blind_var_since(t0)) * np.eye(2)
 
     def _start_vio_ip(self, p: F64) -> None:
         assert self._initial_pose is not None
@@ -223,7 +343,7 @@ class Fusion:
             q, C, kind = np.asarray(registered[0], float)[:2], np.asarray(registered[1], float)[:2, :2], \
                 Corrector.REGISTRATION
             C = C + self.conf.registration_floor_m**2 * np.eye(2)
-        self._guess = (q.copy(), C.copy(), pc.copy())
+        self._guess = (q.copy(), C.copy(), pc.copy(), int(t_capture_ns))
         self.window.append(_Kf(t_capture_ns, pc, q.copy(), C.copy()))
         self._realign(t_capture_ns)
         self._instant_update(pc, q, C, kind, t_capture_ns)
@@ -263,10 +383,22 @@ class Fusion:
 
     def _realign(self, t_ns: int) -> None:
         kfs = list(self.window)
+        # Keyframe odom positions relative to the newest one: drift accrued without vision in between makes
+        # the older ones less certain (isotropic, added to their observation covariance), or, beyond
+        # blind.window_drift_m, unusable in the same fit.
+        newest = max((k.t_ns for k in kfs), default=0)
+        c_new = self._cum_at(newest)
+        keep = [k for k in kfs if c_new - self._cum_at(k.t_ns) <= self.conf.blind.window_drift_m**2]
+        if len(keep) < len(kfs):
+            self.counts.window_drops += len(kfs) - len(keep)
+            self.window.clear()
+            self.window.extend(keep)
+            kfs = keep
         if len(kfs) < self.conf.align.min_keyframes:
             return
+        covs = np.array([k.cov + max(c_new - self._cum_at(k.t_ns), 0.0) * np.eye(2) for k in kfs])
         al = align_window(np.array([k.p_odom for k in kfs]), np.array([k.q_map for k in kfs]),
-                          np.array([k.cov for k in kfs]), self.stride, self.conf.align)
+                          covs, self.stride, self.conf.align)
         self.counts.alignments += 1
         if al is None or not al.trusted:
             return
@@ -275,10 +407,14 @@ class Fusion:
         z, R = al.apply(p_now), al.cov_at(p_now)
         if self.conf.anchored_decorrelate:
             R = R * len(kfs)
+        # The odometry since the newest keyframe the fit rests on (an inlier: an outlier, e.g. a black frame's
+        # junk retrieval, constrains nothing) maps the present; its drift is shared with the state.
+        inl = al.inliers if len(al.inliers) == len(kfs) else np.ones(len(kfs), bool)
+        common = self.blind_var_since(max((k.t_ns for k, m in zip(kfs, inl, strict=True) if m), default=newest))
         if self.ekf is None or self.status is FixStatus.LOST:
-            self._anchor(al, z, R, t_ns)
+            self._anchor(al, z, R + common * np.eye(2), t_ns)
             return
-        if self.ekf.nis(z, R) > self.ekf.gate:
+        if self.ekf.nis(z, R, common) > self.ekf.gate:
             self._disagreements += 1
             if self._disagreements >= self.conf.realign_after_disagreements:
                 # The filter sits on a wrong alignment: trusted evidence has pointed elsewhere repeatedly.
@@ -288,7 +424,7 @@ class Fusion:
         self._disagreements = 0
         self.alignment = al
         if self.conf.anchored_updates:
-            self._count(Corrector.ANCHORED, self.ekf.update(z, R, gated=True).accepted)
+            self._count(Corrector.ANCHORED, self.ekf.update(z, R, gated=True, common_var=common).accepted)
 
     def _anchor(self, al: Alignment, z: F64, R: F64, t_ns: int) -> None:
         if self.ekf is not None:
@@ -307,9 +443,11 @@ class Fusion:
         d = self._now_odom(p_capture) - p_capture
         z, R = shift_observation(en, cov, d, self.alignment.yaw, self.alignment.cov[0, 0],
                                  self._q_d(d))
-        res = self.ekf.update(z, R, gated=True)
+        res = self.ekf.update(z, R, gated=True, common_var=self.blind_var_since(t_capture_ns))
         self._count(kind, res.accepted)
-        if kind in (Corrector.INSTANT, Corrector.REGISTRATION):
+        # A rejected observation of a frame the VIO could not track (black, blurred) is no evidence against
+        # the alignment: it does not count towards ``lost``.
+        if kind in (Corrector.INSTANT, Corrector.REGISTRATION) and (res.accepted or not self._blind_at(t_capture_ns)):
             if res.accepted:
                 self._rejections = 0
             else:
@@ -328,3 +466,18 @@ class Fusion:
 
     def _count(self, kind: Corrector, accepted: bool) -> None:
         (self.counts.updates if accepted else self.counts.rejections)[kind.value] += 1
+
+
+def _horizontal_var(cov: F64 | None) -> float | None:
+    """Mean horizontal position variance of a VIO covariance (6x6 ``[rot, pos]``, or a 3x3/2x2 position block)."""
+    if cov is None:
+        return None
+    c = np.asarray(cov, float)
+    if c.shape == (6, 6):
+        c = c[3:5, 3:5]
+    elif c.shape in ((3, 3), (2, 2)):
+        c = c[:2, :2]
+    else:
+        return None
+    v = 0.5 * float(np.trace(c))
+    return v if math.isfinite(v) else None

@@ -12,10 +12,16 @@ Table II methods. The VIO+IP baseline is the only one that reads ground truth (f
 
 from __future__ import annotations
 
+import bisect
+import contextlib
+import dataclasses
 import math
 import os
+import shutil
+import threading
 import time
-from collections.abc import Callable, Sequence
+from collections import deque
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -24,7 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from runtime.config import to_dict
-from runtime.errors import ConfigError, FlightFormatError, LocalizationError
+from runtime.errors import ConfigError, LocalizationError
 from runtime.frames import R_to_quat_wxyz, quat_wxyz_to_R, rot_z
 from runtime.localize.fusion import Baseline, FusedState, Fusion, FusionConf
 from runtime.localize.keyframes import KeyframeConf, KeyframeSelector
@@ -32,6 +38,7 @@ from runtime.localize.worker import QueryWorker
 from runtime.output import TrajectoryRow, TrajectoryWriter, read_retrievals, write_run_json
 from runtime.pack.format import TILE_IMAGES
 from runtime.types import F64, FixStatus, VioStatus
+from runtime.vpr.large import RegionConf
 
 VERSION = 1
 
@@ -49,12 +56,27 @@ class PipelineConf:
     vio_preset: str = "default"
     heading_search_deg: float = 90.0  # rotation step of the query when no heading is known
     max_frames: int | None = None
+    max_duration_s: float | None = None  # stop after this much camera time (pack probes of a bag)
+    # A frame this many frame intervals late starts rows at camera rate from the IMU prediction (camera gap)
+    camera_gap_factor: float = 1.5
+    # Camera-gap rows' added position uncertainty, on top of the preintegration noise: sigma_v t + 0.5 a t^2,
+    # sigma_v the velocity error of the VIO's last state (it exports no velocity covariance; 0.3 m/s is a
+    # consumer-MEMS VIO), a the acceleration left unmodelled by the IMU alone (bias after the VIO's
+    # estimate, vibration)
+    gap_velocity_sigma_mps: float = 0.3
+    gap_accel_sigma_mps2: float = 0.05
+    # the same for odometries without an IMU prediction (recorded poses: constant velocity), where what is
+    # unknown is the vehicle's own acceleration
+    gap_manoeuvre_sigma_mps2: float = 2.0
     flush_every_s: float = 0.5
     progress_every_s: float = 10.0  # of flight time
     registration: bool = True  # sub-tile registration of each keyframe (FULL only; beyond the paper)
     # before the track is anchored, orthorectify keyframes with the heading of the last accepted registration
     registration_heading: bool = True
     vpr_stall_s: float = 30.0  # a VPR query running longer is abandoned and the worker restarted
+    # once aligned, search the tiles near the fused position first (runtime.vpr.large.RegionConf: radius, weak test)
+    region: RegionConf = field(default_factory=RegionConf)
+    onnx_model: str | None = None  # describe keyframes with this `mapbuild export-onnx` model (onnxruntime)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "baseline", Baseline(self.baseline))  # accept "nf" from config layers
@@ -63,9 +85,10 @@ class PipelineConf:
 @dataclass(frozen=True)
 class RunInputs:
     pack: Path
-    flight: Path
+    flight: Path | None  # the flight folder (None when ``source`` names another kind)
     out: Path
     retrievals: Path | None = None
+    source: Any = None  # runtime.sources.SourceSpec: a bag or live sensors instead of the flight folder
 
 
 @dataclass(frozen=True)
@@ -81,6 +104,7 @@ class QueryJob:
     yaw_map_body: float | None  # from the alignment (or an accepted registration); None before either
     compass_deg: float | None
     heading_source: str = "alignment"  # where yaw_map_body came from
+    prior: tuple[F64, F64] | None = None  # fused (en, cov) after a trusted alignment: region search first
 
 
 @dataclass(frozen=True)
@@ -92,10 +116,15 @@ class QueryResult:
 
 
 class Odometry(Protocol):
-    """The frame-path odometry (an adapter over :mod:`runtime.vio`)."""
+    """The frame-path odometry (an adapter over :mod:`runtime.vio`). Optionally also ``predict(t_ns)`` ->
+    ``(T_odom_body, position covariance)`` from the IMU alone, for rows during a camera gap."""
+
+    def feed(self, sample: Any) -> None:
+        """A non-camera sample of the source (IMU, range, baro, ...), in time order."""
+        ...
 
     def frame(self, i: int, t_ns: int, image: NDArray[np.uint8]) -> tuple[F64, VioStatus]:
-        """4x4 ``T_odom_body`` and status at frame ``i``; IMU and altitude up to ``t_ns`` are fed inside."""
+        """4x4 ``T_odom_body`` and status at frame ``i`` (the samples up to ``t_ns`` have been fed)."""
         ...
 
     @property
@@ -104,39 +133,58 @@ class Odometry(Protocol):
 
 @dataclass
 class _Timer:
-    samples: dict[str, list[float]] = field(default_factory=dict)
+    samples: dict[str, _Stat] = field(default_factory=dict)
 
     def add(self, name: str, dt: float) -> None:
-        self.samples.setdefault(name, []).append(dt)
+        self.samples.setdefault(name, _Stat()).add(dt)
 
     def summary(self) -> dict[str, dict[str, float]]:
-        out = {}
-        for k, v in self.samples.items():
-            a = np.asarray(v) * 1e3
-            out[k] = {"n": len(a), "mean_ms": float(a.mean()), "p50_ms": float(np.percentile(a, 50)),
-                      "p90_ms": float(np.percentile(a, 90)), "p99_ms": float(np.percentile(a, 99)),
-                      "max_ms": float(a.max())}
-        return out
+        return {k: v.summary() for k, v in self.samples.items()}
 
 
 def run(conf: PipelineConf, inputs: RunInputs, progress: Callable[[str], None] | None = None, *,
         odometry: Any = None, sinks: Sequence[Callable[[TrajectoryRow], object]] | None = None,
-        meta: dict[str, Any] | None = None) -> dict[str, Any]:
+        meta: dict[str, Any] | None = None, stop: threading.Event | None = None) -> dict[str, Any]:
     """Localize the whole flight; writes ``trajectory.csv``, ``trajectory.tum``, ``run.json`` into ``out``,
     plus ``odometry.npz`` (the VIO poses) and ``retrievals.csv`` (the VPR candidates, replayable with
     ``--retrievals``). ``odometry`` replaces the VIO by a :class:`RecordedOdometry` of an earlier run of the
     same flight (benchmarks run the baselines on one VIO pass). ``sinks`` get every output row as it is
     written (e.g. the MAVLink output to the autopilot). ``meta`` is merged into ``run.json`` (e.g. how the
-    pack was chosen)."""
-    from runtime.flight import Flight
-    from runtime.pack import MapPack
+    pack was chosen).
 
-    say = progress or (lambda s: None)
+    The samples come from ``inputs.source`` (:class:`runtime.sources.SourceSpec`: a flight folder, a ROS bag
+    streamed as it is read, or a live camera + MAVLink), by default the flight folder ``inputs.flight``; the
+    loop reads them in time order, so a replay and a flight on the drone take the same path. Memory does not
+    grow with the flight's length: poses stream to disk, histories are bounded, timings are histograms.
+    ``stop`` (set from a signal handler, e.g. SIGTERM on the drone) ends the run at the next sample with its
+    outputs finished (``run.json`` ``interrupted``), as Ctrl-C does on live sensors."""
+    from runtime.pack import MapPack
+    from runtime.sources import SourceSpec
+
+    spec = inputs.source or SourceSpec(flight=inputs.flight)
     pack = MapPack.open(inputs.pack)
-    flight = Flight.open(inputs.flight)
-    n_frames = len(flight.frame_t_ns) if conf.max_frames is None else min(conf.max_frames, len(flight.frame_t_ns))
-    if n_frames < 2:
-        raise LocalizationError(f"{inputs.flight}: the flight has {n_frames} camera frames; need at least 2")
+    no_vpr = inputs.retrievals is not None or conf.baseline is Baseline.VIO_IP
+    # Pixels are needed by the VIO and the VPR; replaying recorded poses against recorded retrievals needs none.
+    need_images = not no_vpr or not isinstance(odometry, RecordedOdometry)
+    source = spec.open(decode_images=need_images)
+    try:
+        return _run(conf, inputs, spec, source, pack, say=progress or (lambda s: None), odometry=odometry,
+                    sinks=sinks or (), meta=meta or {}, no_vpr=no_vpr, stop=stop)
+    finally:
+        source.close()
+
+
+def _run(conf: PipelineConf, inputs: RunInputs, spec: Any, source: Any, pack: Any, *, say: Callable[[str], None],
+         odometry: Any, sinks: Sequence[Callable[[TrajectoryRow], object]], meta: dict[str, Any],
+         no_vpr: bool, stop: threading.Event | None) -> dict[str, Any]:
+    from runtime.sources import CameraFrame, GnssSample, HeadingSample, ImuSample, RangeSample, Stream
+
+    flight = getattr(source, "flight", None)  # the opened flight folder (for VIO+IP's truth), if that is the source
+    n_known = None if flight is None else len(flight.frame_t_ns)
+    if n_known is not None and conf.max_frames is not None:
+        n_known = min(conf.max_frames, n_known)
+    if n_known is not None and n_known < 2:
+        raise LocalizationError(f"{inputs.flight}: the flight has {n_known} camera frames; need at least 2")
     out = inputs.out
     out.mkdir(parents=True, exist_ok=True)
     stride = float(pack.grid.stride_m)
@@ -144,9 +192,8 @@ def run(conf: PipelineConf, inputs: RunInputs, progress: Callable[[str], None] |
     centre = np.array([(e0 + e1) / 2, (n0 + n1) / 2])
     radius = 0.5 * math.hypot(e1 - e0, n1 - n0)
 
-    odo = odometry if odometry is not None else make_odometry(flight, conf)
-    no_vpr = inputs.retrievals is not None or conf.baseline is Baseline.VIO_IP
-    query_fn = None if no_vpr else make_query(pack, flight, conf)
+    odo = odometry if odometry is not None else make_odometry(source, conf)
+    query_fn = None if no_vpr else make_query(pack, source, conf)
     external = _external_retrievals(inputs.retrievals, pack) if inputs.retrievals is not None else []
     notes: list[str] = []
     if query_fn is not None and conf.registration and conf.baseline is Baseline.FULL and not can_register(pack):
@@ -157,42 +204,64 @@ def run(conf: PipelineConf, inputs: RunInputs, progress: Callable[[str], None] |
         # Tile images are read lazily by the VPR worker, where a damaged pack would only show up as failed
         # queries: hash them once here so a tampered pack is refused before the flight starts.
         pack.verify_array(TILE_IMAGES)
-
+    # what `foundloc eval OUT` scores against by default: the flight folder; for a bag, OUT/truth once written
+    # (the recording itself until then, which eval refuses by name when it holds no truth)
+    truth_path = getattr(flight, "path", None) if flight is not None else spec.path
     doc: dict[str, Any] = {
         "version": VERSION,
         "pack": {"path": str(inputs.pack), "pack_id": pack.pack_id, "crs_epsg": pack.crs.to_epsg(),
                  "stride_m": stride},
-        "flight": {"path": str(inputs.flight), "frames": n_frames, "metadata": flight.metadata},
+        "flight": {"path": str(truth_path) if truth_path is not None else None, "frames": n_known,
+                   "metadata": getattr(source, "metadata", None) or {}},
+        "source": spec.describe(),
         "retrievals": str(inputs.retrievals) if inputs.retrievals else None,
         "config": to_dict(conf),
         "odometry": odo.name,
         "odometry_replay": str(odo.path) if isinstance(odo, RecordedOdometry) else None,
         "complete": False,
         "notes": notes,
-        **(meta or {}),
+        **meta,
     }
     write_run_json(out, doc)
 
     fusion: Fusion | None = None
     kf_sel = KeyframeSelector(conf.keyframes)
+    live = bool(getattr(source, "live", False))
     worker: QueryWorker[QueryJob, QueryResult] | None = None
     if query_fn is not None:
-        worker = QueryWorker(query_fn, conf.queue_size, blocking=not conf.realtime, synchronous=conf.sync_vpr,
-                             stall_s=conf.vpr_stall_s)
+        # A replay as fast as possible waits for VPR (every keyframe is queried); paced or live, the frame
+        # path never waits: the stalest keyframe is dropped when VPR is busy.
+        worker = QueryWorker(query_fn, conf.queue_size, blocking=not (conf.realtime or live),
+                             synchronous=conf.sync_vpr, stall_s=conf.vpr_stall_s)
     timer = _Timer()
-    t_frames = flight.frame_t_ns[:n_frames]
-    hist_t: list[int] = []
-    hist_p: list[F64] = []
+    frame_latency = _Stat()
+    # Odom positions of the recent rows, for late measurements (external retrievals, captured up to a frame ago).
+    hist_t: deque[int] = deque(maxlen=_HISTORY)
+    hist_p: deque[F64] = deque(maxlen=_HISTORY)
     ext_i = 0
     errors: list[str] = []
     wall0 = time.perf_counter()
-    t0 = int(t_frames[0])
-    next_progress = conf.progress_every_s
+    pace = conf.realtime and not live  # a live source arrives at sensor rate by itself
+    lookahead = not live  # a replay knows the range/compass sample just after a frame; live waits for none
+    rng_aux = _Nearest(Stream.RANGE in source.streams, lookahead)
+    hdg_aux = _Nearest(Stream.HEADING in source.streams, lookahead)
+    feed = getattr(odo, "feed", None)
+    predict = getattr(odo, "predict", None)
+    odo_log = _OdometryLog(out)
+    truth = _TruthLog(out / TRUTH_DIR, source, spec) if Stream.GNSS in source.streams else None
     late_frames = 0
-    frame_latency: list[float] = []
+    n_seen = 0  # camera frames taken from the source
+    n_bad = 0
+    bad_frames: list[str] = []  # the first few messages
+    t0: int | None = None
+    t_last_frame: int | None = None
+    intervals: deque[int] = deque(maxlen=15)
+    pending: deque[_Pending] = deque()
+    gap = _Gap()
+    next_progress = conf.progress_every_s
+    n_resets = 0
+    interrupted = False
 
-    rec_T: list[F64] = []
-    rec_status: list[str] = []
     # The VPR candidates of this run, replayable with --retrievals (not rewritten by a replay, whose input
     # may be this very file).
     ret_log = open(out / "retrievals.csv" if worker is not None else os.devnull, "w", encoding="utf-8")  # noqa: SIM115
@@ -204,8 +273,6 @@ def run(conf: PipelineConf, inputs: RunInputs, progress: Callable[[str], None] |
     # it is the best heading estimate for orthorectifying the next keyframes (issue 7).
     reg_yaw_map_odom: float | None = None
     side_write_errors = [0]
-    bad_frames: list[str] = []
-    black: NDArray[np.uint8] = np.zeros((flight.camera.height, flight.camera.width, 3), np.uint8)
 
     def fuse(done_list: list[Any]) -> None:
         nonlocal n_registered, reg_yaw_map_odom
@@ -233,135 +300,580 @@ def run(conf: PipelineConf, inputs: RunInputs, progress: Callable[[str], None] |
                     reg_yaw_map_odom = y
             timer.add("vpr_latency", d.latency_s)
 
-    need_images = worker is not None or not isinstance(odo, RecordedOdometry)
-    frames = FramePrefetcher(flight, n_frames) if need_images else None
-    with TrajectoryWriter(out, conf.flush_every_s) as writer:
-        n_resets = 0
-        for i in range(n_frames):
-            t_ns = int(t_frames[i])
-            if conf.realtime:
-                due = wall0 + (t_ns - t0) * 1e-9 / conf.speed
-                lag = due - time.perf_counter()
-                if lag > 0:
-                    time.sleep(lag)
-                elif lag < -0.1:
-                    late_frames += 1
-            arrive = time.perf_counter()
-            img = _NO_IMAGE
-            if frames is not None:
-                try:
-                    img = frames.get(i)
-                except FlightFormatError as exc:  # a damaged frame is a camera dropout, not the end of the flight
-                    img = black
-                    bad_frames.append(str(exc))
-            ta = time.perf_counter()
-            timer.add("read", ta - arrive)
-            T_odom_body, vio_status = odo.frame(i, t_ns, img)
-            tb = time.perf_counter()
-            rec_T.append(T_odom_body)
-            rec_status.append(vio_status.value)
-            timer.add("vio", tb - ta)
-            p_odom = T_odom_body[:3, 3].copy()
-            if fusion is None and conf.baseline is Baseline.VIO_IP and vio_status is VioStatus.INITIALISING:
-                # VIO+IP starts from the true pose of the first frame the VIO tracks (an initialising VIO
-                # holds its position while the drone already moves).
-                writer.write(_row(pack, FusedState(t_ns, centre, radius**2 * np.eye(2), FixStatus.DEAD_RECKONING,
-                                                   None), T_odom_body))
-                continue
-            if fusion is None:
-                initial = _initial_pose_from_truth(flight, pack, t_ns) if conf.baseline is Baseline.VIO_IP else None
-                fusion = Fusion(conf.fusion, stride, centre, radius, conf.baseline, _ip_alignment(initial, T_odom_body))
-            # A VIO reset keeps the odometry frame continuous (runtime.vio.pipeline), so the alignment stays.
-            n_resets += vio_status is VioStatus.RESET
-            hist_t.append(t_ns)
-            hist_p.append(p_odom)
-            # external retrievals whose capture time has come
-            while ext_i < len(external) and external[ext_i][0] <= t_ns:
-                te, en_c, sc = external[ext_i]
-                ext_i += 1
-                if te >= t0:
-                    fusion.on_retrieval(te, _odom_at(te, hist_t, hist_p), en_c, sc)
-            if worker is not None:
-                if vio_status is not VioStatus.INITIALISING and kf_sel(t_ns, p_odom):
-                    yaw_ob = math.atan2(T_odom_body[1, 0], T_odom_body[0, 0])
-                    agl = _nearest(flight.range, t_ns)
-                    agl = agl if agl is not None else odo.agl(p_odom)
-                    yaw_mb, h_src = fusion.heading_yaw_map_body(yaw_ob), "alignment"
-                    if yaw_mb is None and reg_yaw_map_odom is not None and conf.registration_heading:
-                        yaw_mb, h_src = reg_yaw_map_odom + yaw_ob, "registration"
-                    worker.submit(QueryJob(t_ns, i, img, T_odom_body[:3, :3].copy(), p_odom, agl,
-                                           yaw_mb, _compass(flight, t_ns), h_src))
-                fuse(worker.poll())
-            tc = time.perf_counter()
-            st = fusion.on_vio(t_ns, p_odom)
-            row = _row(pack, st, T_odom_body)
-            writer.write(row)
-            for sink in sinks or ():
-                sink(row)
-            td = time.perf_counter()
-            timer.add("fusion+write", td - tc)
-            frame_latency.append(td - arrive)
-            if (t_ns - t0) * 1e-9 >= next_progress:
-                next_progress += conf.progress_every_s
-                wall = time.perf_counter() - wall0
-                say(f"  t={((t_ns - t0) * 1e-9):6.1f} s  frame {i + 1}/{n_frames}  status={st.status.value:15s} "
-                    f"std={math.sqrt(max(st.cov[0, 0], 0)):7.1f} m  x{((t_ns - t0) * 1e-9) / max(wall, 1e-9):.2f} "
-                    "real time" + _health(writer, worker, bad_frames))
+    def external_until(t_ns: int) -> None:
+        nonlocal ext_i
+        assert fusion is not None and t0 is not None
+        while ext_i < len(external) and external[ext_i][0] <= t_ns:
+            te, en_c, sc = external[ext_i]
+            ext_i += 1
+            if te >= t0:
+                fusion.on_retrieval(te, _odom_at(te, hist_t, hist_p), en_c, sc)
+
+    def emit(st: FusedState, T_odom_body: F64) -> None:
+        row = _row(pack, gap.adjust(st, fusion), T_odom_body)
+        writer.write(row)
+        for sink in sinks:
+            sink(row)
+        gap.last_out_ns = st.t_ns
+        gap.last_T = T_odom_body
+
+    def complete(f: _Pending) -> None:
+        """Everything after the VIO for one frame: late measurements, the keyframe query, fusion, the row."""
+        nonlocal fusion, n_resets
+        if fusion is None and conf.baseline is Baseline.VIO_IP and f.status is VioStatus.INITIALISING:
+            # VIO+IP starts from the true pose of the first frame the VIO tracks (an initialising VIO
+            # holds its position while the drone already moves).
+            writer.write(_row(pack, FusedState(f.t_ns, centre, radius**2 * np.eye(2), FixStatus.DEAD_RECKONING,
+                                               None), f.T_odom_body))
+            return
+        if fusion is None:
+            initial = _initial_pose_from_truth(_truth_flight(source, spec), pack, f.t_ns) \
+                if conf.baseline is Baseline.VIO_IP else None
+            fusion = Fusion(conf.fusion, stride, centre, radius, conf.baseline, _ip_alignment(initial, f.T_odom_body))
+        # A VIO reset keeps the odometry frame continuous (runtime.vio.pipeline), so the alignment stays.
+        n_resets += f.status is VioStatus.RESET
+        hist_t.append(f.t_ns)
+        hist_p.append(f.p_odom)
+        external_until(f.t_ns)
         if worker is not None:
+            if f.keyframe:
+                T = f.T_odom_body
+                yaw_ob = math.atan2(T[1, 0], T[0, 0])
+                agl = rng_aux.value(f.t_ns)
+                agl = agl if agl is not None else f.agl_vio
+                yaw_mb, h_src = fusion.heading_yaw_map_body(yaw_ob), "alignment"
+                if yaw_mb is None and reg_yaw_map_odom is not None and conf.registration_heading:
+                    yaw_mb, h_src = reg_yaw_map_odom + yaw_ob, "registration"
+                worker.submit(QueryJob(f.t_ns, f.index, f.image, T[:3, :3].copy(), f.p_odom, agl,
+                                       yaw_mb, hdg_aux.value(f.t_ns), h_src, search_prior(fusion)))
+            fuse(worker.poll())
+        tc = time.perf_counter()
+        gap.frame(f.t_ns)
+        # the VIO's status and pose covariance tell the fusion when the odometry runs without vision
+        emit(fusion.on_vio(f.t_ns, f.p_odom, f.status, f.cov_odom), f.T_odom_body)
+        td = time.perf_counter()
+        timer.add("fusion+write", td - tc)
+        frame_latency.add(td - f.arrive)
+
+    def gap_rows(now_ns: int) -> None:
+        """Rows at camera rate while no frame comes (the IMU still does): the odometry's IMU prediction
+        through the fusion, reported as dead reckoning with the prediction's uncertainty added."""
+        period = gap.period_ns
+        if fusion is None or pending or period <= 0 or t_last_frame is None or gap.last_out_ns is None:
+            return
+        while now_ns - gap.last_out_ns >= conf.camera_gap_factor * period:
+            t = gap.last_out_ns + period
+            pred = predict(t) if predict is not None else None
+            sigma_a = conf.gap_accel_sigma_mps2
+            if pred is None:  # no IMU prediction (recorded odometry): constant velocity from the last two rows
+                T, cov_inc = gap.extrapolate(t, hist_t, hist_p), np.zeros((3, 3))
+                sigma_a = conf.gap_manoeuvre_sigma_mps2
+            else:
+                T, cov_inc = pred
+            p = T[:3, 3].copy()
+            hist_t.append(t)
+            hist_p.append(p)
+            external_until(t)
+            if worker is not None:
+                fuse(worker.poll())
+            gap.predicted(t, t_last_frame, cov_inc, conf.gap_velocity_sigma_mps, sigma_a)
+            emit(fusion.on_vio(t, p), T)
+
+    def progress_line(t_ns: int) -> None:
+        nonlocal next_progress
+        assert t0 is not None
+        if (t_ns - t0) * 1e-9 < next_progress or fusion is None:
+            return
+        next_progress += conf.progress_every_s
+        wall = time.perf_counter() - wall0
+        st_s = fusion.status.value if not gap.active else "camera gap"
+        of = f"/{n_known}" if n_known is not None else ""
+        say(f"  t={((t_ns - t0) * 1e-9):6.1f} s  frame {n_seen}{of}  status={st_s:15s} "
+            f"std={math.sqrt(max(gap.last_var, 0.0)):7.1f} m  x{((t_ns - t0) * 1e-9) / max(wall, 1e-9):.2f} "
+            "real time" + _health(writer, worker, bad_frames, n_bad, gap))
+
+    limit_frames = conf.max_frames
+    limit_ns = None if conf.max_duration_s is None else int(conf.max_duration_s * 1e9)
+    try:
+        writer = TrajectoryWriter(out, conf.flush_every_s)
+    except BaseException:
+        odo_log.abandon()
+        raise
+    with writer, _abandon_on_error(odo_log, truth):
+        stopping = False  # the frame limit is reached: read on only until the waiting keyframes are resolved
+        try:
+            for s in source:
+                if stop is not None and stop.is_set():
+                    interrupted = True
+                    break
+                now = s.t_ns
+                if isinstance(s, CameraFrame):
+                    if stopping:
+                        pass
+                    elif limit_ns is not None and t0 is not None and now - t0 > limit_ns:
+                        stopping = True
+                    else:
+                        i = n_seen
+                        n_seen += 1
+                        if t0 is None:
+                            t0 = now
+                        if pace:
+                            due = wall0 + (now - t0) * 1e-9 / conf.speed
+                            lag = due - time.perf_counter()
+                            if lag > 0:
+                                time.sleep(lag)
+                            elif lag < -0.1:
+                                late_frames += 1
+                        arrive = time.perf_counter()
+                        if s.error is not None:
+                            n_bad += 1
+                            if len(bad_frames) < 5:
+                                bad_frames.append(s.error)
+                        if t_last_frame is not None:
+                            intervals.append(now - t_last_frame)
+                            if len(intervals) >= 2:  # the camera's frame interval, robust to the gaps themselves
+                                gap.period_ns = int(np.median(np.asarray(intervals)))
+                        t_last_frame = now
+                        T_odom_body, vio_status = odo.frame(i, now, s.image)
+                        tb = time.perf_counter()
+                        timer.add("vio", tb - arrive)
+                        odo_log.add(now, T_odom_body, vio_status)
+                        p_odom = T_odom_body[:3, 3].copy()
+                        is_kf = worker is not None and vio_status is not VioStatus.INITIALISING \
+                            and kf_sel(now, p_odom)
+                        pending.append(_Pending(
+                            i, now, s.image if is_kf else _NO_IMAGE, T_odom_body, vio_status, p_odom, is_kf,
+                            odo.agl(p_odom) if is_kf else None, arrive, getattr(odo, "last_cov", None)))
+                        if limit_frames is not None and n_seen >= limit_frames:
+                            stopping = True
+                else:
+                    if feed is not None and not stopping:
+                        feed(s)
+                    if isinstance(s, RangeSample):
+                        rng_aux.push(s.t_ns, s.range_m)
+                    elif isinstance(s, HeadingSample):
+                        hdg_aux.push(s.t_ns, s.heading_deg)
+                    elif isinstance(s, GnssSample) and truth is not None:
+                        truth.add(s)
+                while pending and (not pending[0].keyframe or (rng_aux.resolved(pending[0].t_ns, now)
+                                                              and hdg_aux.resolved(pending[0].t_ns, now))):
+                    f = pending.popleft()
+                    complete(f)
+                    progress_line(f.t_ns)
+                if isinstance(s, ImuSample) and not stopping:
+                    gap_rows(now)
+                if stopping and not pending:
+                    break
+        except KeyboardInterrupt:
+            if not live:
+                raise
+            interrupted = True  # Ctrl-C / systemd stop ends a live run: finish the outputs
+        while pending:  # the end of the recording: what a later sample would have resolved, with what came
+            complete(pending.popleft())
+        if worker is not None and fusion is not None:
             fuse(worker.drain())
-    if frames is not None:
-        frames.close()
     ret_log.close()
     wall = time.perf_counter() - wall0
-    np.savez_compressed(out / "odometry.npz", t_ns=np.asarray(t_frames, np.int64), T_odom_body=np.asarray(rec_T),
-                        status=np.asarray(rec_status))
+    odo_log.close()
+    if truth is not None:
+        doc["flight"]["path"] = str(truth.close())
+    doc["flight"]["frames"] = n_seen
+    where = inputs.flight if inputs.flight is not None else spec.path
+    if n_seen < 2:
+        raise LocalizationError(f"{where}: the source delivered {n_seen} camera frames; need at least 2",
+                                hint="check the camera (topic, device) or the recording")
     if fusion is None:  # only VIO+IP waits for the VIO: it never initialised on this (short) flight
-        raise LocalizationError(f"{inputs.flight}: the VIO did not initialise in {n_frames} frames, so --baseline "
+        raise LocalizationError(f"{where}: the VIO did not initialise in {n_seen} frames, so --baseline "
                                 "vio-ip has no known initial pose to start from", hint="use a longer flight")
-    duration = (int(t_frames[-1]) - t0) * 1e-9
+    assert t0 is not None and t_last_frame is not None
+    duration = (t_last_frame - t0) * 1e-9
     c = fusion.counts
     timings = timer.summary()
-    if frame_latency:
-        a = np.asarray(frame_latency) * 1e3
-        timings["frame_latency"] = {"n": len(a), "mean_ms": float(a.mean()), "p50_ms": float(np.percentile(a, 50)),
-                                    "p90_ms": float(np.percentile(a, 90)), "p99_ms": float(np.percentile(a, 99)),
-                                    "max_ms": float(a.max())}
+    if frame_latency.n:
+        timings["frame_latency"] = frame_latency.summary()
     if worker is not None:
         timings["vpr_query"] = _pct(worker.stats.busy_s)
     doc.update(
         complete=True,
+        interrupted=interrupted,
         wall_s=wall,
         flight_duration_s=duration,
         real_time_factor=duration / wall if wall > 0 else None,
         first_fix_s=(fusion.first_fix_ns - t0) * 1e-9 if fusion.first_fix_ns is not None else None,
         timings=timings,
         counts={
-            "frames": c.frames, "retrievals": c.retrievals, "filtered_out": c.filtered_out,
+            "frames": c.frames - gap.rows, "retrievals": c.retrievals, "filtered_out": c.filtered_out,
             "alignments": c.alignments, "trusted_alignments": c.trusted_alignments, "reanchors": c.reanchors,
             "lost_events": c.lost_events, "updates": c.updates, "rejections": c.rejections,
             "keyframes_submitted": worker.stats.submitted if worker else len(external),
             "keyframes_dropped": worker.stats.dropped if worker else 0,
             "vpr_failures": worker.stats.failed if worker else 0, "late_frames": late_frames,
             "vio_resets": n_resets, "registered": n_registered, "heading_sources": heading_sources,
-            "vpr_restarts": worker.stats.restarts if worker else 0, "bad_frames": len(bad_frames),
-            "output_write_errors": writer.write_errors + side_write_errors[0], "output_rows_lost": writer.rows_lost,
+            "vpr_restarts": worker.stats.restarts if worker else 0, "bad_frames": n_bad,
+            "output_write_errors": writer.write_errors + side_write_errors[0] + odo_log.errors,
+            "output_rows_lost": writer.rows_lost,
+            "camera_frames": n_seen, "camera_gaps": gap.episodes, "gap_rows": gap.rows,
+            "longest_camera_gap_s": gap.longest_ns * 1e-9,
         },
         vpr_errors=errors,
-        frame_errors=bad_frames[:5],
+        frame_errors=bad_frames,
     )
+    if odo_log.errors:
+        notes.append(f"odometry.npz not written: {odo_log.last_error}")
     write_run_json(out, doc)
     return doc
 
 
-def _health(writer: Any, worker: Any, bad_frames: list[str]) -> str:
+# Odom history kept for late measurements (external retrievals reach back at most one frame interval).
+_HISTORY = 256
+TRUTH_DIR = "truth"
+
+
+@dataclass
+class _Pending:
+    """A frame past the VIO whose fusion waits, when it is a keyframe, for the range/compass sample that may
+    still come closer to its time (replays only; bounded by the distance to the previous sample)."""
+
+    index: int
+    t_ns: int
+    image: NDArray[np.uint8]
+    T_odom_body: F64
+    status: VioStatus
+    p_odom: F64
+    keyframe: bool
+    agl_vio: float | None  # the VIO's height above its ground plane at this frame (fallback for the range)
+    arrive: float  # perf_counter when the frame was taken from the source
+    cov_odom: F64 | None = None  # the VIO's 6x6 pose covariance at this frame (None: recorded poses)
+
+
+class _Nearest:
+    """The latest samples of a scalar sensor (range, compass) and the value nearest a frame's time: the
+    closest sample within ``max_dt_ns`` on either side, the earlier on a tie (as the index-based replay of a
+    recording chose it). Without ``lookahead`` (live) only samples already received count."""
+
+    def __init__(self, present: bool, lookahead: bool, max_dt_ns: int = 1_000_000_000, keep: int = 64) -> None:
+        self.present = present
+        self.lookahead = lookahead
+        self.max_dt_ns = max_dt_ns
+        self._t: deque[int] = deque(maxlen=keep)
+        self._v: deque[float] = deque(maxlen=keep)
+
+    def push(self, t_ns: int, value: float) -> None:
+        if self._t and t_ns <= self._t[-1]:
+            return  # a repeated stamp: the index-based replay found the first of equal stamps
+        self._t.append(int(t_ns))
+        self._v.append(float(value))
+
+    def resolved(self, t_ns: int, now_ns: int) -> bool:
+        """True once no sample still to come (timestamp >= ``now_ns``) can be nearer ``t_ns`` than those seen."""
+        if not self.present or not self.lookahead:
+            return True
+        if self._t and self._t[-1] >= t_ns:
+            return True
+        if now_ns > t_ns + self.max_dt_ns:
+            return True
+        return bool(self._t) and t_ns - self._t[-1] <= self.max_dt_ns and now_ns >= 2 * t_ns - self._t[-1]
+
+    def value(self, t_ns: int) -> float | None:
+        if not self._t:
+            return None
+        ts = list(self._t)
+        j = bisect.bisect_left(ts, t_ns)
+        cands = [k for k in (j - 1, j) if 0 <= k < len(ts)]
+        k = min(cands, key=lambda k: abs(ts[k] - t_ns))
+        if abs(ts[k] - t_ns) > self.max_dt_ns:
+            return None
+        return self._v[k]
+
+
+class _Gap:
+    """Camera-gap bookkeeping: the uncertainty the rows written without a frame add. During a gap the row's
+    covariance is the fusion's plus the IMU prediction's (white-noise preintegration, plus the velocity and
+    acceleration errors of :class:`PipelineConf`'s ``gap_*``, over the time since the last frame); the status
+    is the fusion's (``aligned`` stays ``aligned``: the alignment is not in doubt, the std says how far the
+    position may be off, and consumers such as the MAVLink output gate on it). Once frames return, the added
+    uncertainty stays on the rows until the fusion accepts a correction the gap's drift does not share (an
+    instant or registration fix, or a re-anchoring: the anchored corrector maps the same odometry)."""
+
+    def __init__(self) -> None:
+        self.last_out_ns: int | None = None
+        self.period_ns = 0  # median of the recent frame intervals (0: not known yet)
+        self.last_T: F64 = np.eye(4)  # the pose of the last row
+        self.active = False
+        self.rows = 0
+        self.episodes = 0
+        self.longest_ns = 0
+        self.last_var = 0.0
+        self._extra: F64 | None = None  # 2x2 added to the rows
+        self._marker: tuple[int, int] | None = None  # fusion corrections when the extra was set
+
+    @staticmethod
+    def _corrections(fusion: Any) -> tuple[int, int]:
+        c = fusion.counts
+        return int(c.updates.get("instant", 0) + c.updates.get("registration", 0)), int(c.reanchors)
+
+    def frame(self, t_ns: int) -> None:
+        self.active = False
+
+    def predicted(self, t_ns: int, t_last_frame: int, cov_inc: F64, velocity_sigma: float,
+                  accel_sigma: float) -> None:
+        dt = (t_ns - t_last_frame) * 1e-9
+        if not self.active:
+            self.episodes += 1
+        self.active = True
+        self.rows += 1
+        self.longest_ns = max(self.longest_ns, t_ns - t_last_frame)
+        c = np.asarray(cov_inc, float)[:2, :2]
+        # the odometry's horizontal axes are not the map's before the alignment: an isotropic bound
+        lam = float(np.max(np.linalg.eigvalsh(0.5 * (c + c.T)))) if np.isfinite(c).all() else 0.0
+        var = max(lam, 0.0) + (velocity_sigma * dt) ** 2 + (0.5 * accel_sigma * dt * dt) ** 2
+        self._extra = var * np.eye(2)
+        self._marker = None
+
+    def adjust(self, st: FusedState, fusion: Any) -> FusedState:
+        if self._extra is None:
+            self.last_var = float(st.cov[0, 0])
+            return st
+        mark = self._corrections(fusion)
+        if not self.active:
+            if self._marker is None:
+                self._marker = mark
+            elif mark != self._marker:  # corrected since the gap: the fusion's covariance holds again
+                self._extra = None
+                self.last_var = float(st.cov[0, 0])
+                return st
+        out = dataclasses.replace(st, cov=st.cov + self._extra)
+        self.last_var = float(out.cov[0, 0])
+        return out
+
+    def extrapolate(self, t_ns: int, hist_t: Sequence[int], hist_p: Sequence[F64]) -> F64:
+        """Pose at ``t_ns`` at the velocity of the last two rows, attitude held (odometries without an IMU
+        prediction)."""
+        p1 = np.asarray(hist_p[-1], float)
+        v = np.zeros(3)
+        if len(hist_t) >= 2 and hist_t[-1] > hist_t[-2]:
+            v = (p1 - np.asarray(hist_p[-2], float)) / (hist_t[-1] - hist_t[-2])
+        T = np.array(self.last_T, float)
+        T[:3, 3] = p1 + v * (t_ns - hist_t[-1])
+        return T
+
+
+class _Stat:
+    """Streaming summary of durations (seconds) in bounded memory: exact count, mean and maximum; percentiles
+    from a histogram of 1 % wide bins from 1 us to about 20 minutes (so within 1 %, rounded up)."""
+
+    _LO = 1e-6
+    _STEP = math.log(1.01)
+    _BINS = 2100
+
+    def __init__(self) -> None:
+        self.n = 0
+        self.total = 0.0
+        self.max = 0.0
+        self.counts = np.zeros(self._BINS, np.int64)
+
+    def add(self, v: float) -> None:
+        v = float(v)
+        if not math.isfinite(v):
+            return
+        self.n += 1
+        self.total += v
+        self.max = max(self.max, v)
+        k = 0 if v <= self._LO else min(self._BINS - 1, int(math.log(v / self._LO) / self._STEP) + 1)
+        self.counts[k] += 1
+
+    def percentile(self, q: float) -> float:
+        if self.n == 0:
+            return math.nan
+        k = int(np.searchsorted(np.cumsum(self.counts), max(1.0, q / 100.0 * self.n)))
+        return min(self._LO * math.exp(k * self._STEP), self.max)
+
+    def summary(self) -> dict[str, float]:
+        return {"n": self.n, "mean_ms": self.total / max(self.n, 1) * 1e3, "p50_ms": self.percentile(50) * 1e3,
+                "p90_ms": self.percentile(90) * 1e3, "p99_ms": self.percentile(99) * 1e3, "max_ms": self.max * 1e3}
+
+
+class _OdometryLog:
+    """``odometry.npz`` in bounded memory: the per-frame VIO poses go to raw side files in chunks as they come,
+    and the archive (the same arrays ``np.load`` reads) is assembled from them at the end. A write error
+    (disk full) abandons the file, counted in ``errors``; the trajectory is not affected."""
+
+    _STATUS = [s.value for s in VioStatus]
+
+    def __init__(self, out: Path, chunk: int = 1024) -> None:
+        self.out = out
+        self.chunk = chunk
+        self.n = 0
+        self.errors = 0
+        self.last_error: str | None = None
+        self._paths = {k: out / f".odometry.{k}.partial" for k in ("t", "T", "s")}
+        self._t: list[int] = []
+        self._T: list[F64] = []
+        self._s: list[int] = []
+        try:
+            self._files: dict[str, Any] | None = {k: open(p, "wb") for k, p in self._paths.items()}  # noqa: SIM115
+        except OSError as exc:
+            self._fail(exc)
+
+    def _fail(self, exc: OSError) -> None:
+        self.errors += 1
+        self.last_error = f"{exc.strerror or exc}"
+        for f in (getattr(self, "_files", None) or {}).values():
+            with contextlib.suppress(OSError):
+                f.close()
+        self._files = None
+        for p in self._paths.values():
+            with contextlib.suppress(OSError):
+                p.unlink()
+
+    def add(self, t_ns: int, T_odom_body: F64, status: VioStatus) -> None:
+        if self._files is None:
+            return
+        self._t.append(int(t_ns))
+        self._T.append(np.asarray(T_odom_body, np.float64))
+        self._s.append(self._STATUS.index(status.value))
+        if len(self._t) >= self.chunk:
+            self._flush()
+
+    def _flush(self) -> None:
+        if self._files is None or not self._t:
+            return
+        try:
+            self._files["t"].write(np.asarray(self._t, np.int64).tobytes())
+            self._files["T"].write(np.asarray(self._T, np.float64).reshape(-1, 16).tobytes())
+            self._files["s"].write(np.asarray(self._s, np.uint8).tobytes())
+            self.n += len(self._t)
+        except OSError as exc:
+            self._fail(exc)
+        self._t, self._T, self._s = [], [], []
+
+    def abandon(self) -> None:
+        """Drop what was logged (the run failed): no ``odometry.npz``, no side files."""
+        for f in (self._files or {}).values():
+            with contextlib.suppress(OSError):
+                f.close()
+        self._files = None
+        for p in self._paths.values():
+            with contextlib.suppress(OSError):
+                p.unlink()
+
+    def close(self) -> None:
+        import zipfile
+
+        self._flush()
+        if self._files is None:
+            return
+        try:
+            for f in self._files.values():
+                f.close()
+            self._files = None
+            tmp = self.out / ".odometry.npz.partial"
+            width = max(len(s) for s in self._STATUS)
+            names = np.array(self._STATUS, dtype=f"<U{width}")
+            members = (("t_ns", "t", np.dtype(np.int64), (self.n,), lambda b: np.frombuffer(b, np.int64), 8),
+                       ("T_odom_body", "T", np.dtype(np.float64), (self.n, 4, 4),
+                        lambda b: np.frombuffer(b, np.float64), 128),
+                       ("status", "s", names.dtype, (self.n,), lambda b: names[np.frombuffer(b, np.uint8)], 1))
+            with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED, allowZip64=True) as zf:
+                for name, key, dtype, shape, decode, rec in members:
+                    with zf.open(name + ".npy", "w", force_zip64=True) as dst, open(self._paths[key], "rb") as src:
+                        np.lib.format.write_array_header_2_0(
+                            dst, {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False,
+                                  "shape": shape})
+                        while block := src.read(rec * 4096):
+                            dst.write(np.ascontiguousarray(decode(block), dtype=dtype).tobytes())
+            os.replace(tmp, self.out / "odometry.npz")
+        except OSError as exc:
+            self._fail(exc)
+            return
+        for p in self._paths.values():
+            with contextlib.suppress(OSError):
+                p.unlink()
+
+
+@contextlib.contextmanager
+def _abandon_on_error(odo_log: _OdometryLog, truth: Any) -> Iterator[None]:
+    """A run that fails leaves no side files of ``odometry.npz`` behind (the trajectory stays as written)."""
+    try:
+        yield
+    except BaseException:
+        odo_log.abandon()
+        if truth is not None:
+            truth.close()
+        raise
+
+
+class _TruthLog:
+    """Ground truth a bag carries (``--gnss-topic``, NavSatFix) written as it comes into ``OUT/truth``: a
+    flight folder with only ``gnss0`` (camera and IMU calibration, no samples), for ``foundloc eval``. The
+    localizer never reads it."""
+
+    def __init__(self, path: Path, source: Any, spec: Any) -> None:
+        import yaml
+
+        from runtime.flight import format as ff
+        from runtime.flight.writer import FlightWriter
+
+        self.path = path
+        if path.exists():
+            shutil.rmtree(path)
+        w = FlightWriter(path)
+        w.write_camera(source.camera)
+        w.close()
+        imu = source.imu
+        d = path / ff.MAV / ff.IMU
+        d.mkdir(parents=True, exist_ok=True)
+        (d / ff.SENSOR_YAML).write_text(yaml.safe_dump({
+            "sensor_type": "imu", "comment": "calibration only: this folder holds ground truth, no IMU samples",
+            "T_BS": {"cols": 4, "rows": 4, "data": [float(v) for v in imu.T_body_imu_matrix.reshape(-1)]},
+            "rate_hz": float(imu.rate_hz), **dataclasses.asdict(imu.noise)}, sort_keys=False))
+        (d / ff.DATA_CSV).write_text(",".join(ff.IMU_COLUMNS) + "\n")
+        g = path / ff.MAV / ff.GNSS
+        g.mkdir(parents=True, exist_ok=True)
+        (g / ff.SENSOR_YAML).write_text(yaml.safe_dump({"sensor_type": "gnss", "comment": "ground truth",
+                                                        "source": str(spec.gnss_topic or "")}, sort_keys=False))
+        self._csv = open(g / ff.DATA_CSV, "w", encoding="utf-8", newline="\n")  # noqa: SIM115
+        self._csv.write(",".join(ff.GNSS_COLUMNS) + "\n")
+        (path / ff.FLIGHT_YAML).write_text(yaml.safe_dump({
+            "name": path.name, "truth_only": True, "source": spec.describe(),
+            "comment": "ground truth of the run's source for foundloc eval; no sensor data"}, sort_keys=False))
+        self._last: int | None = None
+
+    def add(self, s: Any) -> None:
+        if self._last is not None and s.t_ns <= self._last:
+            return  # the format wants increasing stamps (recorders repeat messages on reconnects)
+        self._last = s.t_ns
+        self._csv.write(f"{s.t_ns},{s.latitude:.10f},{s.longitude:.10f},{s.altitude:.10f}\n")
+
+    def close(self) -> Path:
+        self._csv.close()
+        return self.path
+
+
+def _truth_flight(source: Any, spec: Any) -> Any:
+    """The flight whose ground truth VIO+IP reads its initial pose from (only a flight folder has one)."""
+    fl = getattr(source, "flight", None)
+    if fl is not None:
+        return fl
+
+    class _NoTruth:
+        groundtruth = None
+        path = spec.path
+
+    return _NoTruth()
+
+
+def _health(writer: Any, worker: Any, bad_frames: list[str], n_bad: int = 0, gap: Any = None) -> str:
     """Progress-line suffix naming what is degraded (empty when all is well)."""
     parts = []
     if writer.degraded:
         parts.append(f"OUTPUT BLOCKED ({writer.last_error}), rows held in memory")
     if worker is not None and worker.stats.restarts:
         parts.append(f"VPR restarted x{worker.stats.restarts}")
-    if bad_frames:
-        parts.append(f"{len(bad_frames)} unreadable frames")
+    if n_bad or bad_frames:
+        parts.append(f"{max(n_bad, len(bad_frames))} unreadable frames")
+    if gap is not None and gap.active:
+        parts.append("NO CAMERA FRAMES: dead-reckoning on the IMU")
     return ("  [" + "; ".join(parts) + "]") if parts else ""
 
 
@@ -408,26 +920,11 @@ def _scalar(x: Any) -> float:
     return float(np.asarray(x).reshape(-1)[0])
 
 
-def _odom_at(t_ns: int, hist_t: list[int], hist_p: list[F64]) -> F64:
+def _odom_at(t_ns: int, hist_t: Sequence[int], hist_p: Sequence[F64]) -> F64:
     """Odom position at ``t_ns`` (linear between frames)."""
     ts = np.asarray(hist_t, np.float64)
     P = np.asarray(hist_p)
     return np.array([np.interp(float(t_ns), ts, P[:, k]) for k in range(3)])
-
-
-def _nearest(series: Any, t_ns: int, max_dt_s: float = 1.0) -> float | None:
-    if series is None or len(series.t_ns) == 0:
-        return None
-    j = int(np.searchsorted(series.t_ns, t_ns))
-    cands = [k for k in (j - 1, j) if 0 <= k < len(series.t_ns)]
-    k = min(cands, key=lambda k: abs(int(series.t_ns[k]) - t_ns))
-    if abs(int(series.t_ns[k]) - t_ns) * 1e-9 > max_dt_s:
-        return None
-    return float(np.asarray(series.values).reshape(len(series.t_ns), -1)[k, 0])
-
-
-def _compass(flight: Any, t_ns: int) -> float | None:
-    return _nearest(flight.heading, t_ns)
 
 
 def _external_retrievals(path: Path, pack: Any) -> list[tuple[int, F64, F64]]:
@@ -479,43 +976,74 @@ def _ip_alignment(initial: tuple[F64, float] | None, T_odom_body: F64) -> tuple[
 
 # --- adapters to the other stages (VIO, VPR) ----------------------------------------------------------------
 class VioOdometry:
-    """:class:`runtime.vio.pipeline.VioEstimator` fed, before each frame, with every IMU, range and baro
-    sample up to the frame's timestamp (the recording is one clock)."""
+    """:class:`runtime.vio.pipeline.VioEstimator` fed with the source's IMU (rotated into the body frame by
+    the source's ``T_body_imu``), range and baro samples as they arrive, and one pose per camera frame
+    (``flight``: the sensor source, or anything with its ``camera`` and ``imu`` calibration)."""
 
     def __init__(self, flight: Any, conf: PipelineConf) -> None:
         from runtime.vio.conf import make_conf
-        from runtime.vio.pipeline import VioEstimator
+        from runtime.vio.pipeline import VioEstimator, conf_for_flight
 
-        self.vio = VioEstimator(flight.camera, make_conf(conf.vio_preset))
-        self._imu = flight.imu
-        self._range = flight.range
-        self._baro = flight.baro
-        self._i = [0, 0, 0]
+        flight = _calibration(flight)
+        # the flight's IMU noise, offline bias calibration and mounting, as runtime.vio.run_on_flight uses them
+        self.vio = VioEstimator(flight.camera, conf_for_flight(make_conf(conf.vio_preset), flight))
+        # the source's IMU samples are in the IMU frame; the estimator works in the body frame
+        R_body_imu = np.asarray(flight.imu.T_body_imu, float)[:3, :3]
+        self._R_body_imu = None if np.allclose(R_body_imu, np.eye(3)) else R_body_imu
         self.last_cov: F64 | None = None
+        self._gap: tuple[int, Any, int] | None = None  # IMU prediction through a camera gap: (kf t, pim, t done)
 
     @property
     def name(self) -> str:
         return "runtime.vio.VioEstimator"
 
+    def feed(self, s: Any) -> None:
+        """One non-camera sample of the source, in time order (the stream puts those of a frame's instant
+        before the frame)."""
+        from runtime.sources import BaroSample, ImuSample, RangeSample
+
+        if isinstance(s, ImuSample):
+            g, a = s.gyro, s.accel
+            if self._R_body_imu is not None:
+                g, a = self._R_body_imu @ g, self._R_body_imu @ a
+            self.vio.feed_imu(s.t_ns, g, a)
+        elif isinstance(s, RangeSample):
+            self.vio.feed_range(s.t_ns, s.range_m)
+        elif isinstance(s, BaroSample):
+            self.vio.feed_baro(s.t_ns, s.altitude_m)
+
     def frame(self, i: int, t_ns: int, image: NDArray[np.uint8]) -> tuple[F64, VioStatus]:
-        imu = self._imu
-        j = self._i[0]
-        stop = int(np.searchsorted(imu.t_ns, t_ns, side="right"))
-        for k in range(j, stop):
-            self.vio.feed_imu(int(imu.t_ns[k]), imu.gyro[k], imu.accel[k])
-        self._i[0] = stop
-        for slot, series, feed in ((1, self._range, self.vio.feed_range), (2, self._baro, self.vio.feed_baro)):
-            if series is None:
-                continue
-            j = self._i[slot]
-            stop = int(np.searchsorted(series.t_ns, t_ns, side="right"))
-            vals = np.asarray(series.values).reshape(len(series.t_ns), -1)[:, 0]
-            for k in range(j, stop):
-                feed(int(series.t_ns[k]), float(vals[k]))
-            self._i[slot] = stop
         est = self.vio.feed_frame(t_ns, image)
         self.last_cov = est.cov_pose
+        self._gap = None
         return est.T_odom_body, est.status
+
+    def predict(self, t_ns: int) -> tuple[F64, F64] | None:
+        """``T_odom_body`` at ``t_ns`` from the IMU alone (no frame since the last one), as the estimator
+        predicts between keyframes: the last keyframe's state carried by the preintegrated IMU, and the
+        preintegration's position covariance (3x3, odom frame). None before the VIO has started. The
+        integration is extended piece by piece, so a long camera gap costs the same per row."""
+        import gtsam
+
+        vio = self.vio
+        kf = getattr(vio, "_last_kf", None)
+        if kf is None or not getattr(vio.backend, "started", False) or t_ns <= kf.t_ns:
+            return None
+        bias = gtsam.imuBias.ConstantBias(kf.bias_acc, kf.bias_gyro)
+        if self._gap is None or self._gap[0] != kf.t_ns or t_ns < self._gap[2]:
+            self._gap = (kf.t_ns, gtsam.PreintegratedCombinedMeasurements(vio.pim_params, bias), kf.t_ns)
+        k_t, pim, t_done = self._gap
+        vio.imu.integrate(pim, t_done, t_ns)
+        self._gap = (k_t, pim, t_ns)
+        if pim.deltaTij() <= 0:
+            return None
+        nav = pim.predict(gtsam.NavState(gtsam.Pose3(kf.T_odom_body), kf.v_odom), bias)
+        R = kf.T_odom_body[:3, :3]
+        cov = R @ np.asarray(pim.preintMeasCov())[3:6, 3:6] @ R.T
+        T = np.asarray(nav.pose().matrix(), float)
+        if not (np.isfinite(T).all() and np.isfinite(cov).all()):
+            return None
+        return T, cov
 
     def agl(self, p_odom: F64) -> float | None:
         """Height above the ground plane the VIO estimated (None until it has one)."""
@@ -526,50 +1054,20 @@ class VioOdometry:
         return h if h > 1.0 else None
 
 
+def _calibration(source: Any) -> Any:
+    """What the VIO configuration reads from a flight (:func:`runtime.vio.pipeline.conf_for_flight`), for any
+    source: a flight folder as it is; a bag or live sensors as their camera and IMU calibration (``--imu-yaml``),
+    the accelerometer-bias calibration passed the way a flight's ``flight.yaml`` records it."""
+    if getattr(source, "flight", None) is not None or hasattr(source, "metadata"):
+        return source  # a flight folder (its sensor.yaml and flight.yaml hold the calibration)
+    import types
+
+    bias = getattr(source.imu, "accelerometer_bias", None)
+    meta = {"imu_biases": {"accel_const_mps2": [float(v) for v in bias]}} if bias is not None else {}
+    return types.SimpleNamespace(camera=source.camera, imu=source.imu, path=None, metadata=meta)
+
+
 _NO_IMAGE = np.zeros((1, 1, 3), np.uint8)
-
-
-class FramePrefetcher:
-    """Decodes the recording's frames ahead on a thread (bounded), as a camera driver delivers decoded
-    frames: PNG/JPEG decoding is replay overhead that would otherwise sit on the frame path (OpenCV
-    releases the GIL while decoding, so it overlaps with the VIO on a second core)."""
-
-    def __init__(self, flight: Any, n: int, depth: int = 8) -> None:
-        import queue
-        import threading
-
-        self._q: queue.Queue[tuple[int, Any]] = queue.Queue(maxsize=depth)
-        self._stop = threading.Event()
-
-        def work() -> None:
-            for i in range(n):
-                if self._stop.is_set():
-                    return
-                try:
-                    item: tuple[int, Any] = (i, flight.image(i))
-                except Exception as exc:  # handed to the frame path, which raises it there
-                    item = (i, exc)
-                while not self._stop.is_set():
-                    try:
-                        self._q.put(item, timeout=0.1)
-                        break
-                    except queue.Full:
-                        continue
-
-        self._t = threading.Thread(target=work, name="frame-prefetch", daemon=True)
-        self._t.start()
-
-    def get(self, i: int) -> NDArray[np.uint8]:
-        j, img = self._q.get()
-        if j != i:
-            raise LocalizationError(f"frame prefetch out of order: wanted {i}, got {j}")
-        if isinstance(img, BaseException):
-            raise img
-        return np.asarray(img)
-
-    def close(self) -> None:
-        self._stop.set()
-        self._t.join(timeout=2.0)
 
 
 class RecordedOdometry:
@@ -594,6 +1092,9 @@ class RecordedOdometry:
     def name(self) -> str:
         return f"recorded:{self.path}"
 
+    def feed(self, s: Any) -> None:
+        """The recorded poses already include the sensors."""
+
     def frame(self, i: int, t_ns: int, image: NDArray[np.uint8]) -> tuple[F64, VioStatus]:
         if i >= len(self.t_ns) or int(self.t_ns[i]) != t_ns:
             raise LocalizationError(f"{self.path}: recorded odometry does not match frame {i} of this flight")
@@ -604,8 +1105,17 @@ class RecordedOdometry:
 
 
 def make_odometry(flight: Any, conf: PipelineConf) -> VioOdometry:
-    """The VIO of :mod:`runtime.vio` fed from the flight's IMU and altitude sensors."""
+    """The VIO of :mod:`runtime.vio` fed from the source's IMU and altitude sensors (``flight``: the sensor
+    source, with its camera and IMU calibration)."""
     return VioOdometry(flight, conf)
+
+
+def search_prior(fusion: Fusion | None) -> tuple[F64, F64] | None:
+    """The fused position and covariance for a keyframe's region search, once a trusted alignment anchors the
+    filter (status ``aligned``); ``None`` before, while lost, and for baselines without a filter."""
+    if fusion is None or fusion.ekf is None or fusion.status is not FixStatus.ALIGNED:
+        return None
+    return fusion.ekf.x[:2].copy(), fusion.ekf.P[:2, :2].copy()
 
 
 def make_query(pack: Any, flight: Any, conf: PipelineConf) -> Callable[[QueryJob], QueryResult]:
@@ -614,12 +1124,23 @@ def make_query(pack: Any, flight: Any, conf: PipelineConf) -> Callable[[QueryJob
     The keyframe is orthorectified to a north-up view at the pack's ground resolution, centred on the point
     below the camera (so a matching tile's centre is the drone's position), with the VIO attitude (tilt)
     and the heading from, in order: the current alignment, the compass, or a search over
-    ``n_rotations`` headings keeping the one whose best match scores highest.
+    ``n_rotations`` headings keeping the one whose best match scores highest. With a fused prior in the job
+    (after a trusted alignment) the tiles near it are searched first (``conf.region``,
+    :class:`runtime.vpr.large.RegionSearch`); ``extra["region"]`` says how each query was answered.
+    ``conf.onnx_model`` describes with that ONNX export instead of torch (refused unless it is the pack's
+    extractor).
     """
+    from runtime.vpr.large import RegionSearch
     from runtime.vpr.prepare import ViewCentre
     from runtime.vpr.retrieval import Retriever
 
-    retriever = Retriever.from_pack(pack)
+    onnx = None
+    if conf.onnx_model is not None:
+        from runtime.features.onnx_backend import open_for_pack
+
+        onnx = open_for_pack(conf.onnx_model, pack)
+    retriever = Retriever.from_pack(pack, extractor=onnx)
+    region = RegionSearch(retriever.index, pack.grid, pack.tiles, conf.region)
     use_reg = conf.registration and conf.baseline is Baseline.FULL and can_register(pack)
     R_body_cam = flight.camera.T_body_cam_matrix[:3, :3]
     camera = flight.camera
@@ -643,13 +1164,12 @@ def make_query(pack: Any, flight: Any, conf: PipelineConf) -> Callable[[QueryJob
                                    R_world_cam=rot_z(y) @ R_level @ R_body_cam, centre=ViewCentre.NADIR)
                  for y in yaws]
         desc = retriever.describe(list(views))
-        ids, scores = retriever.search(desc, conf.top_k)
-        best = int(np.argmax(scores[:, 0]))
-        keep = ids[best] >= 0
-        tid = ids[best][keep].astype(np.int64)
+        found = region.search(desc, conf.top_k, job.prior)  # the whole map unless the prior's region answers
+        best, tid = found.row, found.ids
         en = np.stack([tiles.easting[tid], tiles.northing[tid]], axis=1).astype(float)
-        sc = scores[best][keep].astype(float)
-        extra: dict[str, Any] = {"heading_source": source, "yaw_map_body": yaws[best], "agl_m": agl}
+        sc = found.scores.astype(float)
+        extra: dict[str, Any] = {"heading_source": source, "yaw_map_body": yaws[best], "agl_m": agl,
+                                 "region": found.record()}
         if use_reg and agl:
             extra["registered"] = _register(pack, views[best], tid, en, sc, conf, extra)
         return QueryResult(tid, sc, en, extra)

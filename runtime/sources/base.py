@@ -1,8 +1,10 @@
 """The sensor source protocol: what the pipeline reads, whatever the sensors come from.
 
 A source yields :data:`Sample` objects in non-decreasing timestamp order (one clock, integer ns), in the
-frames of ``../shared/docs/flight-format.md``: IMU in the body frame FLU (specific force, +9.81 m/s^2 on z
-at rest), images RGB as captured (distorted), heading in degrees clockwise from true north.
+frames of ``../shared/docs/flight-format.md``: IMU as the sensor measured it (specific force, +9.81 m/s^2 up
+at rest), in the IMU frame that ``ImuSpec.T_body_imu`` maps into the body frame FLU (identity unless a
+calibration says otherwise; the VIO applies it), images RGB as captured (distorted), heading in degrees
+clockwise from true north. A camera frame that was due but unreadable comes with ``error`` set.
 
 Replay sources (flight folder, bag) run as fast as the consumer pulls; live sources block on the sensors
 and never end on their own (``close()`` stops them).
@@ -15,6 +17,7 @@ import heapq
 import itertools
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -50,6 +53,9 @@ class ImuSample:
 class CameraFrame:
     t_ns: int
     image: NDArray[np.uint8]  # HxWx3 RGB (or HxW grey), distorted as captured
+    # Set when the frame was due but could not be read (a damaged file in a recording): ``image`` is then
+    # black, so the VIO sees a dropout rather than the flight ending.
+    error: str | None = None
     stream: Stream = field(default=Stream.CAMERA, init=False, repr=False)
 
 
@@ -115,10 +121,49 @@ class ImuSpec:
     rate_hz: float = 200.0
     noise: ImuNoise = DEFAULT_IMU_NOISE
     T_body_imu: tuple[tuple[float, ...], ...] = tuple(tuple(r) for r in np.eye(4).tolist())
+    # offline accelerometer-bias calibration (m/s^2, IMU frame; sensor.yaml ``accelerometer_bias``), if any
+    accelerometer_bias: tuple[float, float, float] | None = None
 
     @property
     def T_body_imu_matrix(self) -> F64:
         return np.asarray(self.T_body_imu, dtype=float)
+
+    @classmethod
+    def from_yaml(cls, path: str | Path, rate_hz: float = 200.0) -> ImuSpec:
+        """A Kalibr / EuRoC IMU ``sensor.yaml`` (``--imu-yaml``): the four noise densities, and optionally
+        ``T_BS``, ``rate_hz`` and ``accelerometer_bias``. Errors name the file and the field."""
+        import yaml
+
+        from runtime.errors import FlightFormatError
+
+        path = Path(path)
+        try:
+            d = yaml.safe_load(path.read_text())
+        except FileNotFoundError:
+            raise FlightFormatError(path, "IMU sensor.yaml not found", hint="check the --imu-yaml path") from None
+        except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
+            raise FlightFormatError(path, f"cannot read the IMU sensor.yaml ({type(exc).__name__})") from None
+        if not isinstance(d, dict):
+            raise FlightFormatError(path, "not a sensor.yaml (a mapping of fields expected)")
+        try:
+            noise = ImuNoise(*(float(d[k]) for k in ("gyroscope_noise_density", "gyroscope_random_walk",
+                                                      "accelerometer_noise_density", "accelerometer_random_walk")))
+            T = d.get("T_BS")
+            if isinstance(T, dict):
+                T = T.get("data")
+            T_body_imu = np.eye(4) if T is None else np.asarray(T, dtype=float).reshape(4, 4)
+            bias = d.get("accelerometer_bias")
+            acc = None if bias is None else tuple(float(v) for v in np.asarray(bias, float).reshape(3))
+            rate = float(d.get("rate_hz", rate_hz))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise FlightFormatError(path, f"IMU field missing or malformed: {exc}") from None
+        values = [noise.gyroscope_noise_density, noise.gyroscope_random_walk, noise.accelerometer_noise_density,
+                  noise.accelerometer_random_walk, rate, *T_body_imu.ravel(), *(acc or ())]
+        if not np.isfinite(values).all() or rate <= 0:
+            raise FlightFormatError(path, "noise densities, T_BS, rate_hz and accelerometer_bias must be finite "
+                                          "numbers (rate_hz positive)")
+        return cls(rate_hz=rate, noise=noise, T_body_imu=tuple(tuple(r) for r in T_body_imu.tolist()),
+                   accelerometer_bias=acc)  # type: ignore[arg-type]
 
 
 @runtime_checkable

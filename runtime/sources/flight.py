@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import queue
+import threading
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
+import numpy as np
+
+from runtime.errors import FlightFormatError
 from runtime.flight import Flight
 from runtime.sources.base import (
     BaroSample,
@@ -20,20 +26,31 @@ from runtime.sources.base import (
     merge_streams,
 )
 
+_NO_IMAGE = np.zeros((1, 1, 3), np.uint8)
+
 
 class FlightSource(SourceBase):
-    """Time-ordered samples of a recorded flight; images are read from disk as they are reached.
+    """Time-ordered samples of a recorded flight; images are decoded ahead on a thread (at most
+    ``prefetch`` frames), as a camera driver delivers decoded frames: PNG/JPEG decoding is replay overhead
+    that would otherwise sit on the frame path (OpenCV releases the GIL while decoding).
 
-    ``gnss0`` is ground truth, so it is only yielded with ``include_ground_truth=True`` (converters,
-    evaluation); the localizer never asks for it.
+    A frame whose file is missing or damaged is yielded black with :attr:`CameraFrame.error` set (a camera
+    dropout, not the end of the flight). ``decode_images=False`` yields 1x1 placeholders (replays of
+    recorded odometry that need no pixels). ``gnss0`` is ground truth, so it is only yielded with
+    ``include_ground_truth=True`` (converters, evaluation); the localizer never asks for it.
     """
 
     live = False
 
-    def __init__(self, path: str | Path | Flight, *, include_ground_truth: bool = False) -> None:
+    def __init__(self, path: str | Path | Flight, *, include_ground_truth: bool = False,
+                 decode_images: bool = True, prefetch: int = 8) -> None:
         self.flight = path if isinstance(path, Flight) else Flight.open(path)
         fl = self.flight
         self.path = fl.path
+        self.metadata = fl.metadata
+        self.decode_images = decode_images
+        self.prefetch = max(1, int(prefetch))
+        self._stops: list[threading.Event] = []
         self.camera = fl.camera
         self.imu = ImuSpec(rate_hz=fl.imu.rate_hz, noise=fl.imu.noise,
                            T_body_imu=tuple(tuple(r) for r in fl.imu.T_body_imu.tolist()))
@@ -51,8 +68,48 @@ class FlightSource(SourceBase):
             yield ImuSample(int(imu.t_ns[i]), imu.gyro[i].copy(), imu.accel[i].copy())
 
     def _frames(self) -> Iterator[Sample]:
-        for t_ns, rgb in self.flight.images():
-            yield CameraFrame(t_ns, rgb)
+        fl = self.flight
+        if not self.decode_images:
+            for t in fl.frame_t_ns:
+                yield CameraFrame(int(t), _NO_IMAGE)
+            return
+        q: queue.Queue[tuple[int, Any, str | None]] = queue.Queue(maxsize=self.prefetch)
+        stop = threading.Event()
+        self._stops.append(stop)
+        black = np.zeros((fl.camera.height, fl.camera.width, 3), np.uint8)
+
+        def work() -> None:
+            for i in range(len(fl)):
+                try:
+                    item: tuple[int, Any, str | None] = (int(fl.frame_t_ns[i]), fl.image(i), None)
+                except FlightFormatError as exc:
+                    item = (int(fl.frame_t_ns[i]), black, str(exc))
+                except Exception as exc:  # anything else is raised on the consumer's side, not lost here
+                    item = (int(fl.frame_t_ns[i]), exc, None)
+                while not stop.is_set():
+                    try:
+                        q.put(item, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if stop.is_set():
+                    return
+
+        thread = threading.Thread(target=work, name="frame-prefetch", daemon=True)
+        thread.start()
+        try:
+            for _ in range(len(fl)):
+                t_ns, img, err = q.get()
+                if isinstance(img, BaseException):
+                    raise img
+                yield CameraFrame(t_ns, img, err)
+        finally:  # the consumer stopped early (max frames, an error) or the flight ended
+            stop.set()
+            thread.join(timeout=2.0)
+
+    def close(self) -> None:
+        for stop in self._stops:
+            stop.set()
 
     def __iter__(self) -> Iterator[Sample]:
         fl = self.flight

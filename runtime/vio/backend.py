@@ -10,7 +10,9 @@ Factors per keyframe k (a fixed-lag factor graph in the sense of the FoundLoc pa
 - ``GenericProjectionFactorCal3_S2(X[k], L[j])`` with the camera extrinsics, Huber-robust, for every
   tracked ground point seen in at least two keyframes with enough parallax. Explicit landmarks
   rather than smart factors keep the fixed-lag marginalisation exact: a landmark leaves the window
-  (is marginalised) one lag after it was last seen, whatever its track length;
+  (is marginalised) one lag after it was last seen (``LandmarkWindow.LAST_SEEN``, the default), or with
+  its oldest observing keyframe (``OLDEST_KEYFRAME``, preset ``realtime``: the marginal prior stays on poses
+  only and sparse, see ``Backend._landmark_stamp``; a longer track restarts as a new landmark);
 - altitude: ``z(X[k]) = z_ground + range * cos(tilt)`` (rangefinder over near-flat ground, ``z_ground``
   fixed at initialisation) or ``z = baro - baro_0`` (barometer), as a ``GPSFactor`` whose horizontal
   sigmas are effectively infinite.
@@ -44,7 +46,7 @@ from gtsam.symbol_shorthand import B, L, V, X
 from numpy.typing import NDArray
 
 from runtime.camera import PinholeRadTan
-from runtime.vio.conf import Smoother, VioConf
+from runtime.vio.conf import LandmarkWindow, Smoother, VioConf
 from runtime.vio.frontend import FrameTracks
 
 F64 = NDArray[np.float64]
@@ -70,6 +72,7 @@ class KfState:
 class _Track:
     obs: list[tuple[int, F64]] = field(default_factory=list)  # (kf index, undistorted uv)
     lm: int | None = None  # landmark index while it is in the window
+    used_k: int = -1  # newest keyframe whose observation went into a (since marginalised) landmark
 
 
 class Backend:
@@ -87,6 +90,8 @@ class Backend:
         lm.setlambdaInitial(bc.lm_lambda_initial)
         self.lm_params = lm
         self.started = False
+        self.qr_retries = 0  # updates that Cholesky failed and QR completed (see _update)
+        self._oldest_stamp = conf.backend.landmark_window is LandmarkWindow.OLDEST_KEYFRAME
 
     # --- lifecycle ----------------------------------------------------------------------------------
     def start(self, t_ns: int, T_odom_body: F64, v_odom: F64, v_sigma: float, tilt_sigma: float,
@@ -138,11 +143,32 @@ class Backend:
         for tid, uv in zip(tracks.ids.tolist(), tracks.uv, strict=True):
             self.tracks[tid] = _Track([(0, np.asarray(uv, float))])
 
-    def _update(self, g: gtsam.NonlinearFactorGraph, vals: gtsam.Values, stamps: dict[int, float]) -> None:
+    def _update(self, g: gtsam.NonlinearFactorGraph, vals: gtsam.Values, stamps: dict[int, float],
+                retry_qr: bool = False) -> None:
         try:
             self.smoother.update(g, vals, stamps)  # type: ignore[arg-type]
+            return
         except RuntimeError as exc:  # IndeterminantLinearSystem, cheirality, ...
-            raise BackendError("smoother update failed: " + " ".join(str(exc).split())[:100]) from exc
+            if not retry_qr or not isinstance(self.smoother, gtsam.BatchFixedLagSmoother):
+                raise BackendError("smoother update failed: " + " ".join(str(exc).split())[:100]) from exc
+            first = exc
+        # Cholesky factors the normal equations (cond(H) ~ 1e13 here, see the module doc), so a rounding-negative
+        # pivot can abort an update of a well-posed window; QR factors the Jacobian (cond ~ 1e6) but costs ~3x as
+        # much per update. The failed update has already added the new factors and values (the batch smoother
+        # inserts, then optimises, then marginalises), so the retry is an empty update with QR, once. Only for a
+        # keyframe with visual factors (``retry_qr``): a window without vision that fails is degenerate, not
+        # unlucky, and the estimator must reset (measured: after a 1 s IMU gap QR "succeeds" there and the
+        # estimator stays DEGRADED without ever triangulating again).
+        params = self.smoother.params()
+        solver = params.getLinearSolverType()
+        params.setLinearSolverType("MULTIFRONTAL_QR")
+        try:
+            self.smoother.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {})
+            self.qr_retries += 1
+        except RuntimeError as exc:
+            raise BackendError("smoother update failed: " + " ".join(str(first).split())[:100]) from exc
+        finally:
+            params.setLinearSolverType(solver)
 
     def _state(self, t_ns: int, k: int, n_visual: int = 0) -> KfState:
         R = self.pose.rotation().matrix()
@@ -187,7 +213,7 @@ class Backend:
         self.kf_t[k] = t_ns
         self.kf_pose[k] = pose_pred
         n_visual = self._add_visual(k, ts, tracks, g, vals, stamps) if tracks is not None else 0
-        self._update(g, vals, stamps)
+        self._update(g, vals, stamps, retry_qr=n_visual > 0)
         if isinstance(self.smoother, gtsam.IncrementalFixedLagSmoother):
             for _ in range(max(bc.max_iterations // 4, 1)):  # extra iSAM2 relinearisation passes
                 self._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {})
@@ -219,13 +245,19 @@ class Backend:
             if tr.lm is not None and lin.exists(L(tr.lm)):
                 g.add(gtsam.GenericProjectionFactorCal3_S2(uv, self.pix_noise, X(k), L(tr.lm), self.cal,
                                                            self.body_P_cam))
-                stamps[L(tr.lm)] = ts
+                if not self._oldest_stamp:
+                    stamps[L(tr.lm)] = ts  # LAST_SEEN: one lag after this observation
+                # else the landmark keeps the stamp of its oldest keyframe (see _landmark_stamp)
                 self.lm_last[tr.lm] = ts
+                tr.used_k = k
                 n += 1
                 continue
             tr.lm = None
-            # observations whose keyframe is still in the window
-            obs = [(kk, u) for kk, u in tr.obs if kk == k or lin.exists(X(kk))]
+            # observations whose keyframe is still in the window and that no marginalised landmark used (their
+            # information is in the marginal prior already: reusing them would count them twice; a variant that
+            # reused the last one drifted 0.45 % against 0.32 % on a 60 s 24 Hz rectangle, with a QR change too)
+            used = tr.used_k if self._oldest_stamp else -1
+            obs = [(kk, u) for kk, u in tr.obs if kk > used and (kk == k or lin.exists(X(kk)))]
             tr.obs = obs
             if len(obs) < bc.min_landmark_views:
                 continue
@@ -236,14 +268,29 @@ class Backend:
             self.next_lm += 1
             tr.lm = j
             vals.insert(L(j), point)
-            stamps[L(j)] = ts
+            stamps[L(j)] = self._landmark_stamp(obs[0][0], ts) if self._oldest_stamp else ts
             self.lm_last[j] = ts
+            tr.used_k = k
             for kk, u in obs:
                 g.add(gtsam.GenericProjectionFactorCal3_S2(u, self.pix_noise, X(kk), L(j), self.cal, self.body_P_cam))
                 n += 1
         for tid in [t for t in self.tracks if t not in seen]:
             del self.tracks[tid]  # the frontend lost it; its landmark stays until marginalised
         return n
+
+    def _landmark_stamp(self, k_oldest: int, ts: float) -> float:
+        """Smoother timestamp of a new landmark: that of its oldest observing keyframe, so that both leave the
+        window in the same update.
+
+        Why, measured (``bench/realtime.py``; 640x512, 24 Hz): a landmark stamped when it was *last* seen
+        outlives the keyframes that observed it, so marginalising a keyframe turns its projection factors
+        into one dense prior over every landmark it saw (a 163-variable ``LinearContainerFactor``, ~500
+        dense dimensions). Every LM iteration and every marginalisation then factors that dense block:
+        300 ms CPU per keyframe, 7x the 24 Hz frame budget. Marginalised together with its oldest keyframe,
+        a landmark leaves only a prior on the poses that saw it (tens of dimensions). The marginalisation
+        stays exact; a track that outlives the window restarts as a new landmark from its later
+        observations only (``_Track.used_k``), so no observation is counted twice."""
+        return min((self.kf_t[k_oldest] - self.t0_ns) * 1e-9, ts)
 
     def _triangulate(self, obs: list[tuple[int, F64]]) -> F64 | None:
         bc = self.conf.backend

@@ -34,6 +34,17 @@ class Factorization(enum.Enum):
     CHOLESKY = "CHOLESKY"
 
 
+class LandmarkWindow(enum.Enum):
+    """When a landmark leaves the fixed-lag window (is marginalised); see ``Backend._landmark_stamp``."""
+
+    # one lag after it was last seen: a long track keeps its long-baseline constraints (the accurate choice;
+    # measured: on short low-resolution flights the other loses scale, 3.4 % -> 26 % on the integration flight)
+    LAST_SEEN = "last-seen"
+    # with its oldest observing keyframe: the marginal prior stays on poses only and sparse, ~4x cheaper per
+    # keyframe at 640x512 24 Hz (bench/realtime.py); a track outliving the window restarts as a new landmark
+    OLDEST_KEYFRAME = "oldest-keyframe"
+
+
 @dataclass(frozen=True)
 class FrontendConf:
     max_features: int = 180
@@ -66,7 +77,9 @@ class ImuConf:
     gyro_walk: float = 2.0e-5
     acc_walk: float = 3.0e-3
     integration_sigma: float = 1e-4
-    noise_inflation: float = 3.0  # applied to a flight's datasheet densities (see pipeline.conf_for_flight)
+    # applied to a flight's datasheet densities, then floored: a robustness factor for airframe vibration a
+    # datasheet leaves out (measured in pipeline.conf_for_flight with bench/vio.py --imu-consistency)
+    noise_inflation: float = 3.0
     min_gyro_noise: float = 1e-4
     min_acc_noise: float = 2e-3
     min_gyro_walk: float = 1e-5
@@ -107,6 +120,7 @@ class BackendConf:
     covariance_every_s: float = 1.0  # the marginal covariance costs more than an update; IMU growth between
     factorization: Factorization = Factorization.QR
     lm_lambda_initial: float = 1e-5  # Levenberg-Marquardt damping at each keyframe's first iteration
+    landmark_window: LandmarkWindow = LandmarkWindow.LAST_SEEN
 
     def __post_init__(self) -> None:
         coerce_enum_fields(self)
@@ -149,6 +163,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     "fast": {"frontend": {"max_features": 120, "klt_levels": 2}, "backend": {"max_iterations": 5}},
     "accurate": {"frontend": {"max_features": 250}, "backend": {"lag_s": 4.0, "max_iterations": 12}},
     "no_altitude": {"use_range": False, "use_baro": False},
+    # real time at 24 Hz 640x512 on 2 cores (bench/realtime.py); drift measured on 60 s 24 Hz flights is the
+    # default's (0.08 % / 0.32 %), but it is less accurate on low-rate, low-resolution cameras
+    "realtime": {"backend": {"landmark_window": "oldest-keyframe"}},
 }
 
 

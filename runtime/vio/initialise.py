@@ -137,17 +137,27 @@ class FlowAlignment:
 
     (``M_j`` the rows x, y of ``R_cam_b0`` at t_j, ``d`` the down direction) is linear once ``d`` is
     fixed; three fixed-point iterations on ``d = g / |g|`` solve it (the VINS-Mono linear alignment,
-    with flow over a plane in place of up-to-scale structure). Gravity comes out right even in a
-    steady turn, where the mean specific force is off by the bank angle. The height, hence the scale,
-    is observable only when the velocity changes direction or magnitude in the window (a turn, a
-    speed change): in a steady straight cruise it is not, the solve is rejected and the estimator
-    stays initialising until the flight manoeuvres.
+    with flow over a plane in place of up-to-scale structure). It is solved for ``x / h0`` and ``1 / h0``:
+    written as above, the flow's noise enters multiplied by the unknown height, so least squares shrinks
+    the height and the velocity towards zero (measured: 21 m for 48 m in a 5 s steady turn, with a
+    residual-based sigma of 1 m); divided by ``h0``, the measured ``m_j`` stands alone on one side.
+    Gravity comes out right even in a steady turn, where the mean specific force is off by the bank
+    angle. The height, hence the scale, is observable only when the velocity changes direction or
+    magnitude in the window (a turn, a speed change): in a steady straight cruise it is not, the solve is
+    rejected and the estimator stays initialising until the flight manoeuvres. A solution is accepted
+    only when its relative sigma is under ``min_rel_sigma_h`` *and* it held within that bound for
+    ``stable_s`` while the window grew (measured: a 5 s window of a steady 0.8 m/s^2 turn is not enough
+    and is refused; an along-track acceleration of 1.7 m/s^2 is accepted after 4.6 s, the VIO scale then
+    0.4 % off).
     """
 
-    def __init__(self, R_body_cam: F64, window_s: float = 3.0, min_rel_sigma_h: float = 0.04) -> None:
+    def __init__(self, R_body_cam: F64, window_s: float = 3.0, min_rel_sigma_h: float = 0.04,
+                 stable_s: float = 1.5) -> None:
         self.R_cb = np.asarray(R_body_cam, float).T
         self.window_s = window_s
         self.min_rel_sigma_h = min_rel_sigma_h
+        self.stable_s = stable_s
+        self.history: list[tuple[int, float]] = []  # (time of the last sample, height solved then)
         self.samples: list[_FlowSample] = []
         self.t0_ns: int | None = None
 
@@ -195,17 +205,21 @@ class FlowAlignment:
                 G[1::2, 2] = -s.x0r[ok, 1]
                 u, *_ = np.linalg.lstsq(G, mi.reshape(-1), rcond=None)  # camera velocity over height
                 tm = 0.5 * (t + tp)
+                # unknowns divided by h0 (see the class docstring): the measured u stands alone on the right
                 A = np.zeros((3, 7))
                 A[:, 0:3] = R_c_b0 + np.outer(u, d) * t
                 A[:, 3:6] = R_c_b0 * tm + np.outer(u, d) * (0.5 * t * t)
-                A[:, 6] = -u
+                A[:, 6] = R_c_b0 @ (s.alpha - ap) / (t - tp) + u * (d @ s.alpha)
                 rows.append(A)
-                rhs.append(-R_c_b0 @ (s.alpha - ap) / (t - tp) - u * (d @ s.alpha))
+                rhs.append(u)
             if len(rows) < 10:
                 return None
-            A = np.vstack(rows + [np.concatenate([np.zeros(3), d * 10.0, [0.0]])[None]])
-            b = np.concatenate(rhs + [np.array([9.80665 * 10.0])])
+            # d . gamma = |g| kappa, weighted like a few hundred flow rows
+            A = np.vstack(rows + [np.concatenate([np.zeros(3), d * 10.0, [-9.80665 * 10.0]])[None]])
+            b = np.concatenate(rhs + [np.zeros(1)])
             sol, *_ = np.linalg.lstsq(A, b, rcond=None)
+            if not sol[6] > 0:
+                return None
             d = sol[3:6] / np.linalg.norm(sol[3:6])
         assert sol is not None
         res = A @ sol - b
@@ -215,12 +229,25 @@ class FlowAlignment:
             cov = s2 * np.linalg.inv(A.T @ A)
         except np.linalg.LinAlgError:
             return None
-        h0, sig_h = float(sol[6]), float(np.sqrt(max(cov[6, 6], 0.0)))
-        g = sol[3:6]
-        self.last = (h0, sig_h, float(np.linalg.norm(g)), sol[0:3])  # for diagnostics
+        kappa, sig_k = float(sol[6]), float(np.sqrt(max(cov[6, 6], 0.0)))
+        if not kappa > 0:
+            return None
+        h0, sig_h = 1.0 / kappa, sig_k / kappa**2
+        g = sol[3:6] / kappa
+        self.last = (h0, sig_h, float(np.linalg.norm(g)), sol[0:3] / kappa)  # for diagnostics
+        t_last = self.samples[-1].t_ns
+        self.history.append((t_last, h0))
         if not (2.0 < h0 < 2000.0) or sig_h > self.min_rel_sigma_h * h0 or abs(np.linalg.norm(g) - 9.80665) > 0.5:
             return None
-        return sol[0:3], g, h0, sig_h
+        # The residual-based sigma assumes independent rows; the flow of tracked points and the IMU increments
+        # are correlated from frame to frame, and it was measured 10x too small (74 +- 2 m for 49 m, 2 s into a
+        # steady turn). So the height must also have held still, within the same relative bound, while the
+        # window grew by stable_s: a weakly excited window's solution wanders as samples arrive.
+        recent = [h for t, h in self.history if t >= t_last - self.stable_s * 1e9]
+        if (t_last - self.history[0][0]) * 1e-9 < self.stable_s or \
+                max(abs(h - h0) for h in recent) > self.min_rel_sigma_h * h0:
+            return None
+        return sol[0:3] / kappa, g, h0, sig_h
 
     def full(self) -> bool:
         """True once the window spans ``window_s``: the caller then starts a new window."""

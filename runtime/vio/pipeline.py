@@ -317,7 +317,11 @@ class VioEstimator:
         if self._align is None or self._align.full() or self._align_pim is None:
             self._align = FlowAlignment(self.R_body_cam, self.conf.init.flow_window_s)
             self._align.t0_ns = t_ns
-            self._align_pim = gtsam.PreintegratedImuMeasurements(self.pim_params, gtsam.imuBias.ConstantBias())
+            # the offline accelerometer-bias calibration, when there is one: over the window a 0.02 m/s^2 bias
+            # is a velocity error of 0.1 m/s, i.e. a few % of the height
+            acc_bias = np.asarray(self.conf.imu.acc_bias_prior()[0], float)
+            self._align_pim = gtsam.PreintegratedImuMeasurements(
+                self.pim_params, gtsam.imuBias.ConstantBias(acc_bias, np.zeros(3)))
             self._align_down = R_odom_body.T @ np.array([0.0, 0.0, -1.0])
             return None
         if t_prev is None or R_cur_prev is None or self._prev_tracks is None:
@@ -381,8 +385,22 @@ def conf_for_flight(conf: VioConf, flight: Any) -> VioConf:
     the depth of a fresh ground point. The floors on the random walks are the part that matters: they
     let the bias move over a keyframe interval by at least 1e-5 rad/s/sqrt(s) (gyro) and 1e-4 m/s^2/sqrt(s)
     (accelerometer), which costs little (the IMU still dominates over a 3 s window) and keeps the
-    factorisation sound. The x3 on the white-noise densities covers what a real airframe adds and a
-    datasheet leaves out (vibration, timing jitter, the sample-and-hold integration)."""
+    factorisation sound.
+
+    The x3 on the white-noise densities is a robustness factor for what a datasheet leaves out on a real
+    airframe; the floors are what the VIO needs. Both by measurement: ``python bench/vio.py
+    --imu-consistency FLIGHT`` preintegrates the IMU as the estimator does (``ImuBuffer.integrate``) from
+    the true state and compares with the true state (error / model sigma, 1 = consistent). On simulated
+    flights whose IMU has exactly its datasheet densities the model is consistent: velocity 0.9-1.1x over
+    0.1-1 s; attitude 1.0x without vibration, 1.1-2.2x with the simulator's 0.05 deg vibration and 2.4-8x at
+    0.2 deg (the vibration between samples). So the x3 is not needed on the simulator (its flights' densities
+    sit under the floors anyway, so it changes nothing there) and is kept for airframes that vibrate more
+    than their datasheet says: measure them. The accelerometer floor was set on the VIO's result: with it at
+    1e-3 m/s^2/sqrt(Hz) the 20 s flight of ``tests/test_localize_integration.py`` (160x128 px) had a 20 %
+    scale error, with 2e-3 (a consumer MEMS density, the default ``ImuConf``) 3.4 %. As the IMU itself is
+    consistent there, what this floor covers is on the visual side (coarse images, a ground that is not a
+    plane of points), which a weaker IMU weighting lets the optimiser absorb: a robustness factor, not an
+    IMU property."""
     import dataclasses
 
     n, c = flight.imu.noise, conf.imu
@@ -408,9 +426,11 @@ def flight_acc_bias(flight: Any) -> tuple[float, float, float] | None:
 
     from runtime.errors import FlightFormatError
 
-    value: Any = None
     path = getattr(flight, "path", None)
-    if path is not None:
+    # a sensor source's IMU spec (runtime.sources.ImuSpec) carries the calibration of an --imu-yaml
+    value: Any = getattr(flight.imu, "accelerometer_bias", None)
+    where: Any = "the IMU calibration"
+    if value is None and path is not None:
         f = Path(path) / "mav0" / "imu0" / "sensor.yaml"
         try:
             value = (yaml.safe_load(f.read_text()) or {}).get("accelerometer_bias")

@@ -112,16 +112,20 @@ def _ramp_integral(t: F64, t0: float, t1: float, n: int = 1) -> F64:
 
 def make_trajectory(
     pattern: Pattern, *, duration_s: float = 60.0, speed: float = 10.0, altitude: float = 60.0,
-    ramp_s: float = 4.0, hover_s: float = 1.0, seed: int = 0,
+    ramp_s: float = 4.0, hover_s: float = 1.0, seed: int = 0, weave_m: float = 8.0,
 ) -> Trajectory:
     """A smooth flight of ``pattern``: hover ``hover_s`` then accelerate to ``speed`` over ``ramp_s``.
 
     Starting from hover makes the static gravity alignment usable; pass ``hover_s=0, ramp_s`` tiny
-    for an in-motion start. ``seed`` varies the direction and the weave slightly.
+    for an in-motion start. ``seed`` varies the direction and the weave slightly; ``weave_m`` is the
+    amplitude of the straight route's lateral weave and height wave (0: an exactly straight, level,
+    constant-velocity cruise, where the IMU sees no acceleration and the scale is unobservable).
     """
     rng = np.random.default_rng(seed)
     psi0 = float(rng.uniform(-math.pi, math.pi))
     dz = float(rng.uniform(1.0, 3.0))
+    if pattern is Pattern.STRAIGHT:
+        dz *= weave_m / 8.0
     c, s = math.cos(psi0), math.sin(psi0)
     t0, t1 = hover_s, hover_s + max(ramp_s, 1e-3)
 
@@ -130,7 +134,7 @@ def make_trajectory(
 
     if pattern is Pattern.STRAIGHT:
         def path(a: F64) -> F64:
-            lat = 8.0 * np.sin(a / 90.0)
+            lat = weave_m * np.sin(a / 90.0)
             x, y = a * c - lat * s, a * s + lat * c
             return np.stack([x, y, altitude + dz * np.sin(a / 150.0)], axis=1)
     elif pattern is Pattern.CIRCLE:
