@@ -32,9 +32,15 @@ def test_frame_path_matches_the_extractor() -> None:
     fe = FrameExtractor(ex)
     for seed, hw in ((0, (90, 120)), (1, (40, 50)), (2, (64, 80))):  # shrink, enlarge, same size
         img = _image(seed, hw)
-        np.testing.assert_allclose(fe(img), ex(img), atol=1e-5)
+        ref = ex.extract_batch([img, img])[0]  # a batch takes the allocating path
+        np.testing.assert_allclose(fe(img), ref, atol=1e-5)
+        # the extractor's own one-image call (the runtime's keyframe query) is the buffered frame path
+        np.testing.assert_allclose(ex(img), ref, atol=1e-5)
+    buf = ex._frame._u8
+    ex(_image(4))
+    assert ex._frame._u8 is buf  # the same input buffer, frame after frame
     rgba = np.dstack([_image(3), np.full((90, 120), 255, np.uint8)])
-    np.testing.assert_allclose(fe(rgba), ex(rgba[..., :3]), atol=1e-5)
+    np.testing.assert_allclose(fe(rgba), ex.extract_batch([rgba[..., :3], rgba[..., :3]])[0], atol=1e-5)
 
 
 def test_bf16_and_int8_fidelity_to_fp32() -> None:

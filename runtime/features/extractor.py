@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import enum
 import logging
+import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -137,6 +138,8 @@ class ViTExtractor:
         self._std = torch.tensor(conf.std, dtype=torch.float32).view(1, 3, 1, 1)
         self._compiled: Callable[[torch.Tensor], torch.Tensor] | None = None
         self._compile_failed = False
+        self._frame: Any = None  # runtime.features.fast.FrameExtractor, made on the first one-image call
+        self._frame_lock = threading.Lock()
 
     @property
     def dim(self) -> int:
@@ -201,6 +204,17 @@ class ViTExtractor:
         return self._compiled is not None and not self._compile_failed
 
     def extract_batch(self, images: Sequence[U8]) -> list[F32]:
+        if len(images) == 1 and self._frame_lock.acquire(blocking=False):
+            # The onboard per-keyframe query: preallocated input buffers (runtime.features.fast), no per-frame
+            # input allocation; a second thread meanwhile takes the allocating path below.
+            try:
+                if self._frame is None:
+                    from runtime.features.fast import FrameExtractor
+
+                    self._frame = FrameExtractor(self)
+                return [self._frame(images[0])]
+            finally:
+                self._frame_lock.release()
         with torch.inference_mode():
             out = self.forward(self._tensor(images))
         arr = out.float().numpy()
