@@ -718,13 +718,7 @@ class _OdometryLog:
     def _fail(self, exc: OSError) -> None:
         self.errors += 1
         self.last_error = f"{exc.strerror or exc}"
-        for f in (getattr(self, "_files", None) or {}).values():
-            with contextlib.suppress(OSError):
-                f.close()
-        self._files = None
-        for p in self._paths.values():
-            with contextlib.suppress(OSError):
-                p.unlink()
+        self.abandon()
 
     def add(self, t_ns: int, T_odom_body: F64, status: VioStatus) -> None:
         if self._files is None:
@@ -749,7 +743,7 @@ class _OdometryLog:
 
     def abandon(self) -> None:
         """Drop what was logged (the run failed): no ``odometry.npz``, no side files."""
-        for f in (self._files or {}).values():
+        for f in (getattr(self, "_files", None) or {}).values():
             with contextlib.suppress(OSError):
                 f.close()
         self._files = None
