@@ -7,7 +7,8 @@ Extractor: the FoundLoc paper's setting, DINO ViT-S/8 at 224x298, up to layer 9 
 facet, with random weights (speed does not depend on the weight values), fp32 and bf16, on ``--threads``
 torch threads (2 = this machine's cores). What makes it fast: only blocks 0..8 and block 9's key
 projection run (blocks 9's attention/MLP and 10-11 are skipped), attention is SDPA's fused CPU kernel, bf16
-matmuls use the CPU's AMX/AVX512-BF16 units through oneDNN, position embeddings are interpolated once
+matmuls use the CPU's AMX/AVX512-BF16 units through oneDNN with weights packed once for them and the
+bias/GELU/residual adds fused into the matmuls (runtime.features.packed), position embeddings are interpolated once
 per input size and cached, and inference runs under ``torch.inference_mode``.
 
 Search: synthetic unit descriptors (a random low-rank mixture, so neighbours are not trivially far apart)
@@ -46,7 +47,10 @@ def _timeit(fn, n: int, warm: int = 2) -> list[float]:  # type: ignore[no-untype
 
 
 def bench_extractor(threads: int, n: int) -> list[tuple[str, str, float, float, float]]:
-    """(name, setting, rate Hz (median), best s, mean cosine of the features to fp32) per extractor."""
+    """(name, setting, rate Hz (median), best s, mean cosine of the features to fp32) per extractor.
+
+    The variants are timed interleaved, one frame each per round, so a change of machine load or clock
+    during the run moves every variant alike and the ratios between them stay fair."""
     import torch
 
     from runtime.features import Backend, ExtractorConf, Facet, Precision, RootSiftExtractor, random_vit_extractor
@@ -54,23 +58,38 @@ def bench_extractor(threads: int, n: int) -> list[tuple[str, str, float, float, 
     torch.set_num_threads(threads)
     rng = np.random.default_rng(0)
     img = (rng.random((224, 298, 3)) * 255).astype(np.uint8)
-    rows = []
-    for prec, compiled in ((Precision.FP32, False), (Precision.BF16, False), (Precision.BF16, True)):
+    variants = (
+        (Precision.FP32, False, False, "plain"),
+        (Precision.FP32, True, False, "packed"),
+        (Precision.BF16, False, False, "plain"),
+        (Precision.BF16, True, False, "packed (default)"),
+        (Precision.BF16, False, True, "torch.compile"),
+    )
+    built = []
+    ref = None
+    for prec, packed, compiled, label in variants:
         conf = ExtractorConf(
             backend=Backend.DINO_V1, layer=9, facet=Facet.KEY, input_hw=(224, 298), precision=prec, threads=threads,
-            compile=compiled,
+            packed=packed, compile=compiled,
         )
         ex = random_vit_extractor(conf, "dino_vits8")
         t0 = time.perf_counter()
-        feats = ex(img)  # the compiled variant compiles here
-        if prec is Precision.FP32:
+        feats = ex(img)  # the compiled variant compiles here, the packed one packs its weights
+        if ref is None:
             ref = feats
         cos = float(np.mean(np.sum(feats * ref, 1) / np.linalg.norm(feats, axis=1) / np.linalg.norm(ref, axis=1)))
         setup = f", compile {time.perf_counter() - t0:.0f} s" if compiled else ""
-        ts = _timeit(lambda ex=ex: ex(img), n)
-        med = statistics.median(ts)
-        name = f"ViT-S/8 224x298 L9 key {prec.value}" + (" torch.compile" if compiled else "")
-        rows.append((name, f"{threads} threads{setup}", 1 / med, min(ts), cos))
+        for _ in range(2):
+            ex(img)
+        built.append((f"ViT-S/8 224x298 L9 key {prec.value} {label}", f"{threads} threads{setup}", ex, cos))
+    times: list[list[float]] = [[] for _ in built]
+    for _ in range(n):
+        for i, (_name, _setting, ex, _cos) in enumerate(built):
+            t = time.perf_counter()
+            ex(img)
+            times[i].append(time.perf_counter() - t)
+    rows = [(name, setting, 1 / statistics.median(ts), min(ts), cos)
+            for (name, setting, _ex, cos), ts in zip(built, times, strict=True)]
     ex2 = RootSiftExtractor(ExtractorConf())
     tile = (rng.random((500, 500, 3)) * 255).astype(np.uint8)
     ts = _timeit(lambda: ex2(tile), n)
@@ -176,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dim", type=int, default=1024, help="descriptor dimension for search (PCA-reduced VLAD)")
     ap.add_argument("--extractor-only", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    n_rep = 5 if args.quick else 15
+    n_rep = 5 if args.quick else 25
     if args.extractor_only:  # child process: OMP_WAIT_POLICY must be set before torch starts OpenMP
         policy = os.environ.get("OMP_WAIT_POLICY", "default")
         for threads in sorted({1, args.threads}):

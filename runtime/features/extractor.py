@@ -62,9 +62,13 @@ class ExtractorConf:
     stride: int | None = None  # patch stride override; None = patch size
     precision: Precision = Precision.FP32
     threads: int | None = None  # torch intra-op threads; None leaves torch's setting
-    # torch.compile (inductor, frozen weights) of the one-image path: about 1.4x the eager bf16 rate on a
-    # 2-core CPU (bench/vpr.py). It compiles on the first frame (tens of seconds; cached on disk by torch)
-    # and falls back to eager, with a warning, where it cannot (no C++ compiler on the board).
+    # oneDNN pre-packed weights with fused bias/GELU/residual epilogues (runtime.features.packed); off only
+    # to save the second copy of the linear weights on a board short of memory. Same features up to rounding.
+    packed: bool = True
+    # torch.compile (inductor, frozen weights) of the one-image path instead of the packed model: on this
+    # project's 2-core CPU it measures within a few percent of the packed path (bench/vpr.py), compiles on the
+    # first frame (tens of seconds; cached on disk by torch) and falls back, with a warning, where it cannot
+    # (no C++ compiler on the board).
     compile: bool = False
     mean: tuple[float, float, float] = IMAGENET_MEAN
     std: tuple[float, float, float] = IMAGENET_STD
@@ -140,6 +144,9 @@ class ViTExtractor:
         self._compile_failed = False
         self._frame: Any = None  # runtime.features.fast.FrameExtractor, made on the first one-image call
         self._frame_lock = threading.Lock()
+        self._packed: Callable[[torch.Tensor], torch.Tensor] | None = None
+        self._packed_tried = False
+        self._packed_lock = threading.Lock()
 
     @property
     def dim(self) -> int:
@@ -184,9 +191,30 @@ class ViTExtractor:
     def _facet(self, x: torch.Tensor) -> torch.Tensor:
         return self.model.facet(x, self.conf.layer, self.conf.facet)
 
+    def _packed_model(self) -> Callable[[torch.Tensor], torch.Tensor] | None:
+        """The packed inference copy (built on first use), or None where it does not apply."""
+        if not self._packed_tried:
+            with self._packed_lock:
+                if not self._packed_tried:
+                    from runtime.features.packed import PackedViT, packed_available
+
+                    # A quantised copy (int8_extractor) has no plain Linear weights to pack.
+                    linears = [m for m in self.model.modules() if "Linear" in type(m).__name__]
+                    plain = all(type(m) is torch.nn.Linear for m in linears)
+                    if self.conf.packed and plain and packed_available():
+                        self._packed = PackedViT(self.model, self.conf.layer, self.conf.facet)
+                    self._packed_tried = True
+        return self._packed
+
+    @property
+    def packed(self) -> bool:
+        """Whether the extractor runs the packed model (False before the first image or where unavailable)."""
+        return self._packed is not None
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """The facet of a normalised input batch (call under ``torch.inference_mode``). One-image batches
-        take the compiled path when ``conf.compile`` (batches of other sizes would each recompile)."""
+        take the compiled path when ``conf.compile`` (batches of other sizes would each recompile); otherwise
+        the packed model (``conf.packed``, where this torch has the oneDNN ops), else the plain one."""
         if self.conf.compile and x.shape[0] == 1 and not self._compile_failed:
             if self._compiled is None:
                 self._compiled = torch.compile(self._facet, dynamic=False, options={"freezing": True})
@@ -196,6 +224,9 @@ class ViTExtractor:
                 self._compile_failed = True
                 log.warning("torch.compile of the extractor failed (%s: %s); running it eagerly",
                             type(exc).__name__, str(exc).splitlines()[0] if str(exc) else "")
+        packed = self._packed_model()
+        if packed is not None:
+            return packed(x)
         return self._facet(x)
 
     @property
