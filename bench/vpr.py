@@ -97,6 +97,37 @@ def bench_extractor(threads: int, n: int) -> list[tuple[str, str, float, float, 
     return rows
 
 
+def profile_extractor(threads: int, n: int) -> list[tuple[str, float, float]]:
+    """Where a packed bf16 frame's time goes: (op class, ms per frame, share) from torch.profiler."""
+    import torch
+    from torch.profiler import ProfilerActivity, profile
+
+    from runtime.features import Backend, ExtractorConf, Facet, Precision, random_vit_extractor
+
+    torch.set_num_threads(threads)
+    conf = ExtractorConf(backend=Backend.DINO_V1, layer=9, facet=Facet.KEY, input_hw=(224, 298),
+                         precision=Precision.BF16, threads=threads)
+    ex = random_vit_extractor(conf, "dino_vits8")
+    img = (np.random.default_rng(0).random((224, 298, 3)) * 255).astype(np.uint8)
+    for _ in range(3):
+        ex(img)
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(n):
+            ex(img)
+    classes = {"linear (oneDNN matmul + fused epilogue)": ("linear", "addmm", "mm"),
+               "attention (SDPA flash kernel)": ("scaled_dot_product", "flash_attention"),
+               "layer norm": ("layer_norm",), "patch embedding": ("convolution",)}
+    total = sum(e.self_cpu_time_total for e in prof.key_averages()) / 1e3 / n
+    rows = []
+    for label, keys in classes.items():
+        ms = sum(e.self_cpu_time_total for e in prof.key_averages()
+                 if any(k in e.key for k in keys)) / 1e3 / n
+        rows.append((label, ms, ms / total))
+    rows.append(("everything else", total - sum(r[1] for r in rows), 1 - sum(r[2] for r in rows)))
+    rows.append(("total (profiled, per frame)", total, 1.0))
+    return rows
+
+
 def bench_vlad(n: int) -> tuple[float, float]:
     from runtime.vpr.vlad import l2n, vlad
 
@@ -194,7 +225,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--dim", type=int, default=1024, help="descriptor dimension for search (PCA-reduced VLAD)")
     ap.add_argument("--extractor-only", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--profile", action="store_true",
+                    help="print where a packed bf16 frame's time goes (op classes) and exit")
     args = ap.parse_args(argv)
+    if args.profile:
+        print("| op class | ms per frame | share |\n|---|---:|---:|")
+        for label, ms, share in profile_extractor(args.threads, 10):
+            print(f"| {label} | {ms:.1f} | {share:.0%} |")
+        return 0
     n_rep = 5 if args.quick else 25
     if args.extractor_only:  # child process: OMP_WAIT_POLICY must be set before torch starts OpenMP
         policy = os.environ.get("OMP_WAIT_POLICY", "default")
