@@ -16,7 +16,8 @@ reported as one. Faults:
 For each: exit status, rows written / frames, rows finite, status in and after the fault window, std
 (sqrt(std_e^2 + std_n^2)) growth during it and whether it only grew, the worst error / std in the window (an
 honest std keeps it under ~3), how long after the window the std is back near its level before (fixes
-resumed), time to the next aligned row after the window, ATE after the window (against gnss_cam0).
+resumed), time to the next aligned row after the window, ATE after the window (against gnss_cam0); and the
+consistency over the whole flight (every aligned row): ATE, err/std p50/p90/max and the fraction over 3, NEES.
 Prints a markdown table. ``--world DIR`` reuses a world built before (``DIR/{pack,flight}``).
 """
 
@@ -191,6 +192,16 @@ def analyse(out: Path, truth_flight: Path, fault: str, n_frames: int, rc: int, w
         res["ate_after_m"] = round(float(err[m].mean()), 1) if m.any() else None
         if ins.any():  # is the reported uncertainty honest while the fault lasts?
             res["max_err_over_std"] = round(float(np.max(err[ins] / np.maximum(sd[ins], 1e-3))), 2)
+        # ... and over the whole flight (every aligned row): err/std (an honest std keeps it mostly under 3)
+        # and the NEES from the per-axis stds (the CSV has no cross term; chi-square(2): mean 2)
+        al = st == "aligned"
+        if al.any():
+            r = err[al] / np.maximum(sd[al], 1e-3)
+            nees = ((tr.en[al, 0] - te[al]) / np.maximum(tr.std[al, 0], 1e-3)) ** 2 + \
+                ((tr.en[al, 1] - tn[al]) / np.maximum(tr.std[al, 1], 1e-3)) ** 2
+            res.update(ate_aligned_m=round(float(err[al].mean()), 2), err_std_p50=round(float(np.median(r)), 2),
+                       err_std_p90=round(float(np.percentile(r, 90)), 2), err_std_max=round(float(r.max()), 2),
+                       frac_err_std_gt3=round(float(np.mean(r > 3.0)), 3), nees_mean=round(float(nees.mean()), 1))
     try:
         doc = json.loads((out / "run.json").read_text())
         res["complete"] = bool(doc.get("complete"))
@@ -238,7 +249,8 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(r)
         print(json.dumps(r), file=sys.stderr)
     cols = ["fault", "rc", "complete", "rows", "finite", "status_in_window", "std_growth_m", "std_monotonic",
-            "std_max_drop_m", "max_err_over_std", "std_back_after_s", "next_fix_after_s", "ate_after_m", "wall_s",
+            "std_max_drop_m", "max_err_over_std", "std_back_after_s", "next_fix_after_s", "ate_after_m",
+            "ate_aligned_m", "err_std_p50", "err_std_p90", "err_std_max", "frac_err_std_gt3", "nees_mean", "wall_s",
             "stderr_last"]
     print("\n## Faults in flight (60 s simulated flight, 10 Hz)\n")
     print("| " + " | ".join(cols) + " |")

@@ -2,8 +2,10 @@
 
 Drift is the RMS position error after the 4-DoF (position + yaw) alignment, in % of the distance
 travelled (also the final error); the scale error comes from the same alignment plus a scale, fitted
-only for that number (never Sim(3) for the drift). Frames before the first estimate and RESET frames
-are left out; a run "diverged" when it reset or its drift exceeds 5 %.
+only for that number (never Sim(3) for the drift). That fitted scale also absorbs drift (a bent track on a
+route of small extent reads as a scale error), so ``local_scale_pct`` gives the median over 10 s windows of
+the estimated path length over the true one, the scale the VIO holds locally. Frames before the first
+estimate and RESET frames are left out; a run "diverged" when it reset or its drift exceeds 5 %.
 
 Two sources of flights:
 - synthetic (default): exact analytic trajectories (``runtime.vio.synthetic``) rendered over the
@@ -33,6 +35,10 @@ one thread), image decoding and rendering excluded.
         --save-rows /tmp/vio-rows.jsonl
     python bench/vio.py --no-synthetic --load-rows /tmp/vio-rows.jsonl   # the table again, from saved rows
     python bench/vio.py --imu-consistency FLIGHT ...   # IMU error vs its sensor.yaml model (needs truth)
+    python bench/vio.py --no-synthetic --flights FLIGHT --preset no_ground   # A/B: altitude on the camera's z only
+
+A cache made before a change of the simulator's configuration fields is refused ("holds a different flight"):
+delete ``--sim-dir`` and let it simulate again.
 """
 
 from __future__ import annotations
@@ -97,9 +103,25 @@ def _synthetic_events(tex: np.ndarray, gsd: float, cam: PinholeRadTan, pattern: 
     return (lambda t_ns: traj.pose(t_ns * 1e-9)[:3, 3]), events()
 
 
+def _local_scale_pct(t_ns: np.ndarray, est: np.ndarray, gt: np.ndarray, window_s: float = 10.0) -> float:
+    """Median over back-to-back ``window_s`` windows of the estimated path length over the true one, as a % error:
+    the scale the VIO holds locally. The fitted ``scale_pct`` also absorbs drift (a bent track on a route of
+    small extent, like a lawnmower's, reads as a scale error); this one does not."""
+    ratios = []
+    edges = np.arange(t_ns[0], t_ns[-1], window_s * 1e9)
+    for a in edges:
+        m = (t_ns >= a) & (t_ns < a + window_s * 1e9)
+        if m.sum() < 3:
+            continue
+        d_gt = float(np.sum(np.linalg.norm(np.diff(gt[m], axis=0), axis=1)))
+        if d_gt > 1.0:
+            ratios.append(float(np.sum(np.linalg.norm(np.diff(est[m], axis=0), axis=1))) / d_gt)
+    return 100.0 * abs(float(np.median(ratios)) - 1.0) if ratios else math.inf
+
+
 def _evaluate(cam: PinholeRadTan, conf: Any, events: Iterator[tuple[str, int, Any]], truth: Any) -> dict[str, Any]:
     vio = VioEstimator(cam, conf)
-    est, gt = [], []
+    est, gt, t_est = [], [], []
     cpu = 0.0
     n_frames = 0
     t_first: int | None = None
@@ -122,6 +144,7 @@ def _evaluate(cam: PinholeRadTan, conf: Any, events: Iterator[tuple[str, int, An
             if e.status in (VioStatus.TRACKING, VioStatus.DEGRADED):
                 est.append(e.T_odom_body[:3, 3])
                 gt.append(truth(t))
+                t_est.append(t)
     row: dict[str, Any] = {"frames": n_frames, "fps": n_frames / max(cpu, 1e-9), "resets": vio.stats.resets,
                            "tracked_pct": 100.0 * len(est) / max(n_frames, 1),
                            "init_s": (t_track - t_first) * 1e-9 if t_track is not None and t_first is not None
@@ -130,9 +153,11 @@ def _evaluate(cam: PinholeRadTan, conf: Any, events: Iterator[tuple[str, int, An
     if len(est) > 10:
         rep = drift(np.array(est), np.array(gt))
         row.update(dist_m=rep.distance_m, drift_pct=rep.drift_pct, final_pct=rep.final_drift_pct,
-                   scale_pct=rep.scale_err_pct)
+                   scale_pct=rep.scale_err_pct, local_scale_pct=_local_scale_pct(np.array(t_est), np.array(est),
+                                                                                  np.array(gt)))
     else:
-        row.update(dist_m=0.0, drift_pct=math.inf, final_pct=math.inf, scale_pct=math.inf)
+        row.update(dist_m=0.0, drift_pct=math.inf, final_pct=math.inf, scale_pct=math.inf,
+                   local_scale_pct=math.inf)
     row["diverged"] = bool(row["resets"] > 0 or row["drift_pct"] > 5.0)
     return row
 
@@ -247,8 +272,8 @@ def _flight_truth(fl: Any) -> Any:
 
 
 def _print(rows: list[dict[str, Any]]) -> None:
-    cols = ["flight", "mode", "dist_m", "drift_pct", "final_pct", "scale_pct", "resets", "init_s", "tracked_pct",
-            "fps"]
+    cols = ["flight", "mode", "dist_m", "drift_pct", "final_pct", "scale_pct", "local_scale_pct", "resets", "init_s",
+            "tracked_pct", "fps"]
     print(" | ".join(f"{c:>12}" for c in cols))
     for r in rows:
         cells = []
@@ -276,7 +301,9 @@ def _print(rows: list[dict[str, Any]]) -> None:
         for why in r.get("reasons", []):
             print(f"  {r['flight']} {r['mode']}: {why}")
     fps = np.array([r["fps"] for r in rows])
-    print(f"frames/s (estimator CPU time, one thread, 640x512): median {np.median(fps):.1f}, min {fps.min():.1f}")
+    load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
+    print(f"frames/s (estimator CPU time, one thread, 640x512): median {np.median(fps):.1f}, min {fps.min():.1f} "
+          f"(load average now {load}: CPU time, but a loaded machine still slows it)")
 
 
 def main(argv: list[str] | None = None) -> int:

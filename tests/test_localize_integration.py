@@ -234,11 +234,8 @@ def test_run_on_a_ros2_bag_equals_the_run_on_its_flight(world: dict[str, Path], 
                     image_encoding=ImageEncoding.RGB8, camera=camera)
     # a bag carries no IMU calibration: the flight's noise densities and accelerometer-bias calibration
     imu_yaml = world["dir"] / "bag_imu.yaml"
+    # (the flight's sensor.yaml, with its accelerometer_bias calibration, serves as the bag's --imu-yaml)
     y = yaml.safe_load((world["flight"] / "mav0" / "imu0" / "sensor.yaml").read_text())
-    bias = (yaml.safe_load((world["flight"] / "flight.yaml").read_text()).get("imu_biases") or {}).get(
-        "accel_const_mps2")
-    if bias is not None:
-        y["accelerometer_bias"] = bias
     imu_yaml.write_text(yaml.safe_dump(y))
     out = world["dir"] / "bag_run"
     args = ["--pack", world["pack_a"], "--bag", bag, "--image-topic", "/cam/image_raw", "--imu-topic", "/imu",

@@ -3,7 +3,8 @@ truth stay inside it, the status stay sane, and fixes resume when images return.
 
 The fusion (pure logic) on synthetic streams: VIO positions with an IMU-only drift during a 10 s blackout
 (statuses ``degraded``), VPR junk meanwhile, registration fixes around it; the old behaviour (no VIO status:
-the std stays flat, the truth leaves 3 sigma) is the control that shows the checks can fail. The real
+on a slow drone the std stays nearly flat, the truth leaves 3 sigma) is the control that shows the checks can
+fail. The real
 pipeline on a rendered flight with 10 s of black frames is ``python bench/faults.py`` (camera-black-10s:
 std growth, monotonic, worst error/std, next fix), a minute-scale run kept out of the suite."""
 
@@ -35,11 +36,12 @@ def _truth(n: int, speed: float = 8.0) -> tuple[np.ndarray, np.ndarray]:
     return t, CENTRE + np.stack([x, y], 1) - 150.0
 
 
-def _blackout_streams(seed: int, v_err: float, a_err: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, list]:
+def _blackout_streams(seed: int, v_err: float, a_err: float,
+                      speed: float = 8.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, list]:
     """Truth, VIO odom positions and statuses: slow drift while tracking; during the blackout an IMU-only
     error ``v_err * tau + a_err * tau^2 / 2`` (kept afterwards: the VIO resumes from where it drifted)."""
     rng = np.random.default_rng(seed)
-    t, truth = _truth(900)
+    t, truth = _truth(900, speed)
     tau = np.clip(t - BLACK[0], 0.0, BLACK[1] - BLACK[0])
     ang = rng.uniform(0, 2 * math.pi)
     blind = (v_err * tau + 0.5 * a_err * tau**2)[:, None] * np.array([math.cos(ang), math.sin(ang)])
@@ -97,13 +99,17 @@ def test_blackout_std_grows_covers_truth_and_fixes_resume(seed: int) -> None:
 
 
 def test_without_the_vio_status_the_blackout_is_trusted_control() -> None:
-    """The control: fed no VIO status (the behaviour before), the same blackout leaves the std flat and the
-    truth outside 3 sigma -- what the test above guards against."""
-    t, truth, p, _status = _blackout_streams(0, v_err=0.3, a_err=0.05)
-    err, sd, _st, _acc = _fly(Fusion(FusionConf(), STRIDE, CENTRE, 2000.0), t, truth, p, None)
+    """The control: fed no VIO status (the behaviour before), a blackout of a slow drone (2 m/s: the drift
+    that grows with the distance flown stays small, the IMU-only error grows with time) leaves the std
+    nearly flat and the truth outside 3 sigma -- what the test above guards against; told the status, the
+    same streams stay within 3 sigma."""
+    t, truth, p, status = _blackout_streams(0, v_err=0.3, a_err=0.05, speed=2.0)
     ins = (t >= BLACK[0]) & (t < BLACK[1])
     i1 = int(np.flatnonzero(ins)[-1])
-    assert sd[i1] < 2.0 and np.any(err[ins] > 3 * sd[ins])
+    err, sd, _st, _acc = _fly(Fusion(FusionConf(), STRIDE, CENTRE, 2000.0), t, truth, p, None)
+    assert sd[i1] < 3.0 and np.any(err[ins] > 3 * sd[ins])
+    err, sd, _st, _acc = _fly(Fusion(FusionConf(), STRIDE, CENTRE, 2000.0), t, truth, p, status)
+    assert np.all(err[ins] <= 3 * sd[ins]) and sd[i1] > 5.0
 
 
 def test_long_frame_interval_counts_as_time_without_vision() -> None:

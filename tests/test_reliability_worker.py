@@ -32,7 +32,7 @@ def test_failing_queries_are_reported_and_the_next_ones_served() -> None:
     res = w.drain()
     assert sorted(d.item for d in res) == list(range(6))
     assert {d.item: d.result for d in res if d.error is None} == {0: 0, 2: 20, 4: 40}
-    assert all("bad" in d.error for d in res if d.item % 2)
+    assert all("bad" in (d.error or "") for d in res if d.item % 2)
     assert w.stats.failed == 3 and w.stats.restarts == 0
 
 
@@ -79,3 +79,19 @@ def test_stalled_worker_is_replaced_and_drain_does_not_hang() -> None:
     assert w.stats.restarts >= 1
     assert {1, 2, 3} <= {d.item for d in res}
     assert 0 not in {d.item for d in res}  # the stalled query's late result is discarded
+
+
+def test_worker_timing_memory_does_not_grow_with_the_flight() -> None:
+    """The per-query timings are streaming summaries: 2 000 keyframes take the same memory as 20, and the
+    summary still counts every query (a list of samples grew by one float per keyframe, for hours)."""
+    w: QueryWorker[int, int] = QueryWorker(lambda x: x, synchronous=True)
+    for i in range(20):
+        w.submit(i)
+    size = (w.stats.busy_s.counts.nbytes, w.stats.latency_s.counts.nbytes)
+    for i in range(1980):
+        w.submit(i)
+    w.drain()
+    assert (w.stats.busy_s.counts.nbytes, w.stats.latency_s.counts.nbytes) == size
+    s = w.stats.latency_s.summary()
+    assert s["n"] == 2000 == len(w.stats.busy_s) and 0.0 <= s["p50_ms"] <= s["p99_ms"] <= s["max_ms"]
+    assert QueryWorker(lambda x: x, synchronous=True).stats.busy_s.summary() == {"n": 0}

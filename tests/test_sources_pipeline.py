@@ -161,9 +161,8 @@ def test_bag_streamed_equals_the_flight(world: dict[str, Path], full_run: tuple[
                         image_encoding=ImageEncoding.RGB8, camera=src.camera)
     # a bag carries no IMU calibration: the flight's noise densities and accelerometer-bias calibration
     imu_yaml = tmp_path / "imu.yaml"
+    # (the flight's sensor.yaml, with its accelerometer_bias calibration, serves as the bag's --imu-yaml)
     y = yaml.safe_load((world["flight"] / "mav0" / "imu0" / "sensor.yaml").read_text())
-    y["accelerometer_bias"] = yaml.safe_load((world["flight"] / "flight.yaml").read_text())["imu_biases"][
-        "accel_const_mps2"]
     imu_yaml.write_text(yaml.safe_dump(y))
     spec = SourceSpec(bag=bag, image_topic="/cam/image_raw", imu_topic="/imu", range_topic="/range",
                       baro_topic="/baro", heading_topic="/hdg", gnss_topic="/fix", imu_yaml=imu_yaml,

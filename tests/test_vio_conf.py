@@ -48,12 +48,12 @@ def test_acc_bias_prior_default_and_calibrated():
     assert mean == (0.1, -0.2, 0.05) and sigma == cal.acc_bias_calib_sigma < imu.acc_bias_sigma
 
 
-def test_calibration_from_flight_metadata_and_sensor_yaml(tmp_path):
-    # the simulator's record in flight.yaml
+def test_calibration_from_sensor_yaml_never_from_the_simulators_truth(tmp_path):
+    # the simulator's record of the TRUE bias in flight.yaml is no calibration: a real flight has no such thing
     fl = _flight(tmp_path / "a", metadata={"imu_biases": {"accel_const_mps2": [0.01, -0.02, 0.03]}})
-    assert flight_acc_bias(fl) == pytest.approx((0.01, -0.02, 0.03))
-    assert conf_for_flight(make_conf(), fl).imu.acc_bias_calib == pytest.approx((0.01, -0.02, 0.03))
-    # sensor.yaml wins, and is rotated from the IMU frame into the body frame
+    assert flight_acc_bias(fl) is None
+    assert conf_for_flight(make_conf(), fl).imu.acc_bias_calib is None
+    # sensor.yaml holds the calibration, and is rotated from the IMU frame into the body frame
     R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
     fl = _flight(tmp_path / "b", {"accelerometer_bias": [0.05, 0.0, -0.01]},
                  {"imu_biases": {"accel_const_mps2": [9, 9, 9]}}, R_body_imu=R)
@@ -70,3 +70,32 @@ def test_malformed_calibration_names_the_file(tmp_path):
     fl = _flight(tmp_path / "a", {"accelerometer_bias": [0.1, "x"]})
     with pytest.raises(FlightFormatError, match="sensor.yaml"):
         flight_acc_bias(fl)
+
+
+def test_simulator_writes_a_calibration_with_a_calibration_error(tmp_path):
+    """``mapbuild simulate`` writes sensor.yaml ``accelerometer_bias`` = true constant bias + a calibration error
+    of ``accel_bias_calibration_std`` per axis (its own random stream), and that is what the VIO reads."""
+    from types import SimpleNamespace
+
+    from mapbuild.simulate import run
+    from mapbuild.simulate.config import ImuConf
+    from mapbuild.simulate.sensors import accel_bias_calibration
+    from mapbuild.simulate.testmaps import make_test_map
+    from runtime.flight import Flight
+
+    conf = ImuConf()
+    assert conf.accel_bias_calibration_std is not None and conf.accel_bias_calibration_std > 0
+    truth = SimpleNamespace(accel_bias_const=np.array([0.02, -0.01, 0.03]))
+    err = np.array([accel_bias_calibration(truth, conf, seed) for seed in range(400)]) - truth.accel_bias_const
+    assert abs(err.mean()) < 0.2 * conf.accel_bias_calibration_std
+    assert err.std() == pytest.approx(conf.accel_bias_calibration_std, rel=0.15)
+    assert accel_bias_calibration(truth, ImuConf(accel_bias_calibration_std=None), 0) is None
+
+    ortho = make_test_map(tmp_path / "m.tif", size_m=500.0, gsd_m=1.0, seed=7)
+    out = run({"camera": {"width": 48, "height": 32}, "render": False, "seed": 3,
+               "trajectory": {"duration_s": 1.0, "pattern": "random"}}, ortho, tmp_path / "fl")
+    fl = Flight.open(out)
+    true_b = np.array(fl.metadata["imu_biases"]["accel_const_mps2"])
+    calib = np.array(flight_acc_bias(fl))
+    assert calib == pytest.approx(fl.metadata["imu_biases"]["accel_calibration_mps2"])
+    assert 0 < np.abs(calib - true_b).max() < 5 * conf.accel_bias_calibration_std

@@ -161,6 +161,32 @@ def test_starts_in_straight_cruise_with_a_barometer(texture):
 
 
 @pytest.mark.slow
+def test_rangefinder_holds_the_scale_in_straight_cruise(texture):
+    """In motion from the first frame on an exactly straight, level, constant-velocity route with a rangefinder:
+    the IMU observes no scale there, so the range must, through the ground chain that ties it to the landmarks
+    (measured: scale error 0.18 %; with the range on the camera's z alone, preset ``no_ground``, 2.0 %, the
+    landmarks then floating above the ground, as they settled 6 m high on a 1 km lawnmower at 80 m)."""
+    import gtsam
+
+    tex, gsd = texture
+    traj, _, events = flight_events(tex, gsd, pattern=Pattern.STRAIGHT, duration_s=8.0, with_range=True,
+                                    hover_s=0.0, ramp_s=1e-3, t_start=1.0, seed=2, weave_m=0.0)
+    vio, est, gt, statuses = _fly(texture, events, make_conf("default"), traj)
+    assert vio.stats.resets == 0 and vio.backend.ground_chain
+    rep = drift(est, gt)
+    assert rep.distance_m > 50
+    assert rep.scale_err_pct < 1.0, rep
+    assert rep.drift_pct < 0.5, rep
+    # the landmarks lie on the true ground: the camera's height over them is the true 50 m, within 1 %
+    window = vio.backend.smoother.calculateEstimate()
+    keys = window.keys()  # a gtsam KeyVector (Values is not iterable)
+    z_lm = [window.atPoint3(k)[2] for k in keys if chr(gtsam.Symbol(k).chr()) == "l"]
+    assert len(z_lm) > 30
+    height = vio._last.T_odom_body[2, 3] - float(np.median(z_lm))
+    assert height == pytest.approx(50.0, rel=0.01)
+
+
+@pytest.mark.slow
 def test_straight_cruise_without_altitude_waits_for_excitation(texture):
     """In motion from the first frame, exactly straight, level and at constant velocity, no rangefinder or
     barometer: the IMU reads gravity only, so the scale is unobservable and the estimator must say so (stay

@@ -131,6 +131,10 @@ class ImuConf:
     gyro_bias_init_std: float = 5.0e-5  # rad/s, turn-on bias (about 10 deg/h)
     accel_bias_const_std: float = 0.02  # m/s^2 per axis: a constant bias a calibration can remove
     accel_bias_const: tuple[float, float, float] | None = None  # explicit constant bias (overrides the draw)
+    # m/s^2 per axis: error of the offline calibration of that constant bias, written as sensor.yaml
+    # ``accelerometer_bias`` (about 1 mg, what a calibration leaves after temperature and turn-on changes);
+    # None: no calibration is written (the VIO then assumes an uncalibrated bias about zero)
+    accel_bias_calibration_std: float | None = 0.01
     noise: bool = True  # False: exact specific force and rate (no noise, no bias)
 
 

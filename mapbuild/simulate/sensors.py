@@ -82,6 +82,17 @@ def simulate_imu(dyn: Dynamics, conf: ImuConf, rng: np.random.Generator, chunk: 
     return ImuSamples(t_ns, gyro, accel, gyro_true, accel_true, b_g, b_a, ba_const, imu_noise(conf))
 
 
+def accel_bias_calibration(imu: ImuSamples, conf: ImuConf, seed: int) -> F64 | None:
+    """What an offline calibration of the IMU reports for its constant accelerometer bias (IMU frame): the
+    true constant bias plus a calibration error of ``accel_bias_calibration_std`` per axis, or None when no
+    calibration is simulated. Its own random stream (from ``seed``), so that it changes no other sensor."""
+    if conf.accel_bias_calibration_std is None:
+        return None
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(202,)))
+    err = rng.standard_normal(3) * float(conf.accel_bias_calibration_std) if conf.noise else np.zeros(3)
+    return np.asarray(imu.accel_bias_const, float) + err
+
+
 @dataclass(frozen=True, eq=False)
 class ScalarSensors:
     range_t_ns: I64

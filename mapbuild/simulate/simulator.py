@@ -20,7 +20,13 @@ from mapbuild.simulate.appearance import params_for
 from mapbuild.simulate.config import CameraConf, ImageFormat, SimConf, load_conf
 from mapbuild.simulate.dynamics import Dynamics
 from mapbuild.simulate.render import GroundMap, Pose, Renderer
-from mapbuild.simulate.sensors import ground_truth, sample_times_ns, simulate_imu, simulate_scalars
+from mapbuild.simulate.sensors import (
+    accel_bias_calibration,
+    ground_truth,
+    sample_times_ns,
+    simulate_imu,
+    simulate_scalars,
+)
 from runtime.camera import PinholeRadTan
 from runtime.config import to_dict
 from runtime.flight import FlightWriter
@@ -180,7 +186,9 @@ def run(conf: SimConf | Mapping[str, Any] | None, ortho_path: str | Path, out_di
         shutil.rmtree(tmp)
     with FlightWriter(tmp, image_format=conf.camera.image_format.value,
                       jpeg_quality=conf.camera.jpeg_quality) as w:
-        w.write_imu(imu.t_ns, imu.gyro, imu.accel, rate_hz=conf.imu.rate_hz, noise=imu.noise)
+        calib = accel_bias_calibration(imu, conf.imu, conf.seed)
+        w.write_imu(imu.t_ns, imu.gyro, imu.accel, rate_hz=conf.imu.rate_hz, noise=imu.noise,
+                    accelerometer_bias=calib)
         w.write_range(scal.range_t_ns, scal.range_m, rate_hz=conf.sensors.range_rate_hz,
                       noise_m=conf.sensors.range_noise_m)
         w.write_baro(scal.baro_t_ns, scal.baro_m, rate_hz=conf.sensors.baro_rate_hz,
@@ -226,7 +234,8 @@ def run(conf: SimConf | Mapping[str, Any] | None, ortho_path: str | Path, out_di
             },
             "trajectory": sim.traj.info,
             "wind": {"mean_enu_mps": sim.dyn.wind_mean.tolist()},
-            "imu_biases": {"accel_const_mps2": imu.accel_bias_const.tolist(),
+            "imu_biases": {"accel_const_mps2": imu.accel_bias_const.tolist(),  # the truth; the VIO reads sensor.yaml
+                           "accel_calibration_mps2": None if calib is None else calib.tolist(),
                            "gyro_initial_radps": imu.b_gyro[0].tolist()},
             "counts": {"frames": int(len(frame_t)) if conf.render else 0, "imu": int(len(imu.t_ns)),
                        "duration_s": float(sim.traj.duration)},

@@ -81,6 +81,24 @@ class BlindConf:
 
 
 @dataclass(frozen=True)
+class DriftConf:
+    """The odometry's drift fraction measured in flight (:meth:`Fusion._measure_drift`), instead of assumed.
+
+    Between two registration fixes the map displacement they show and the odometry displacement mapped by the
+    alignment differ by the odometry's error over that stretch (scale, the alignment's yaw error, drift) plus
+    the two fixes' own errors; with ``e`` that difference, ``L`` the distance and ``C1, C2`` the fixes'
+    covariances, ``(|e|^2 - tr C1 - tr C2) / L^2`` estimates ``f^2`` times a chi-square(2) variable, so the
+    median over the last ``window`` pairs divided by its median (2 ln 2) estimates the drift fraction ``f``
+    (robust to a wrong fix, which spoils two pairs). The EKF uses it where it exceeds ``EkfConf.drift_frac``
+    (a young VIO's scale can be 20 % off; a 2 % assumption then made the filter trust a 5 m error)."""
+
+    enabled: bool = True
+    window: int = 5
+    min_pair_m: float = 5.0  # shorter pairs measure the fixes' noise, not the drift
+    max_frac: float = 0.3
+
+
+@dataclass(frozen=True)
 class FusionConf:
     filter: FilterConf = field(default_factory=FilterConf)
     align: AlignConf = field(default_factory=AlignConf)
@@ -98,6 +116,7 @@ class FusionConf:
     # overconfident (NEES ~200) and gated out correct fixes on the e2e flight.
     registration_floor_m: float = 1.5
     blind: BlindConf = field(default_factory=BlindConf)
+    drift: DriftConf = field(default_factory=DriftConf)
 
 
 @dataclass(frozen=True)
@@ -176,6 +195,10 @@ class Fusion:
         self._cum_hist: deque[tuple[int, float]] = deque(maxlen=max(int(conf.blind.history), 2))
         self._cum_base = 0.0
         self._blind_spans: deque[list[int]] = deque(maxlen=256)  # [start, end] capture-time spans, bounded
+        # The measured drift fraction (DriftConf): the previous registration fix and the recent pair samples.
+        self._last_fix: tuple[int, F64, F64, F64] | None = None
+        self._drift_samples: deque[float] = deque(maxlen=max(int(conf.drift.window), 1))
+        self.drift_frac = float(conf.ekf.drift_frac)
         if baseline is Baseline.VIO_IP and initial_pose is None:
             raise ValueError("the vio-ip baseline needs the initial pose")
 
@@ -202,6 +225,10 @@ class Fusion:
         d = p - self._p_last
         self._p_last = p
         visual = vs is VioStatus.TRACKING and not held and dt <= self.conf.blind.max_frame_gap_s
+        if vs in (VioStatus.RESET, VioStatus.INITIALISING):
+            # a restarted VIO drifts differently (its scale is young): its drift is measured afresh
+            self._drift_samples.clear()
+            self._last_fix = None
         if visual and dt > 0.0:
             self._v_odom = 0.7 * self._v_odom + 0.3 * d[:2] / dt
         # A resetting or re-initialising VIO reports placeholder covariances (1e2, 1e6), not its uncertainty.
@@ -211,7 +238,9 @@ class Fusion:
         if self.baseline is Baseline.VPR_ONLY:
             return self._vpr_only_state(t_ns)
         if self.ekf is not None and self.alignment is not None:
-            self.ekf.propagate(d, self.alignment.yaw, self.alignment.cov[0, 0], self._q_d(d))
+            # the EKF's drift model: a fraction of the distance flown since its last update, correlated
+            # along the way (not white per frame), plus the alignment's yaw uncertainty across it
+            self.ekf.propagate(d, self.alignment.yaw, self.alignment.cov[0, 0])
             self.ekf.inflate(inc)
             return FusedState(t_ns, self.ekf.x.copy(), self.ekf.P.copy(), self.status, self.alignment.yaw)
         if self.ekf is not None:
@@ -271,11 +300,34 @@ class Fusion:
         return any(a <= t_ns <= b for a, b in self._blind_spans)
 
     def _q_d(self, d: F64) -> F64:
-        """Odometry increment covariance from a drift model (``drift_frac`` of the distance flown): the
-        VIO's own marginal covariance is not used yet (a fixed-lag smoother's marginals are not
+        """Odometry increment covariance from the drift model (the drift fraction in use, of the distance
+        flown): the VIO's own marginal covariance is not used (a fixed-lag smoother's marginals are not
         increments)."""
         step = float(np.linalg.norm(d[:2]))
-        return (self.conf.ekf.drift_frac * step) ** 2 * np.eye(2)
+        return (self.drift_frac * step) ** 2 * np.eye(2)
+
+    def _measure_drift(self, t_ns: int, p_odom: F64, z: F64, C: F64) -> None:
+        """One pair sample of the odometry drift fraction from this registration fix and the previous one
+        (:class:`DriftConf`); sets the EKF's drift fraction from the robust estimate."""
+        conf = self.conf.drift
+        last, self._last_fix = self._last_fix, (t_ns, p_odom.copy(), z.copy(), C.copy())
+        if not conf.enabled or last is None or self.alignment is None or t_ns <= last[0]:
+            return
+        if self.blind_var_since(last[0]) > 0.0:  # time without vision in between: the blind model covers it
+            return
+        dp = p_odom[:2] - last[1][:2]
+        dist = float(np.linalg.norm(dp))
+        if dist < conf.min_pair_m:
+            return
+        e = (z - last[2]) - self.alignment.rotate(dp)
+        sample = (float(e @ e) - float(np.trace(C)) - float(np.trace(last[3]))) / dist**2
+        if not math.isfinite(sample):
+            return
+        self._drift_samples.append(sample)
+        f2 = max(float(np.median(np.asarray(self._drift_samples))), 0.0) / (2.0 * math.log(2.0))
+        self.drift_frac = max(float(self.conf.ekf.drift_frac), min(math.sqrt(f2), conf.max_frac))
+        if self.ekf is not None:
+            self.ekf.set_drift_frac(self.drift_frac)
 
     def _dead_reckoning_guess(self, p: F64) -> tuple[F64, F64]:
         if self._guess is None:
@@ -342,6 +394,7 @@ class Fusion:
         if registered is not None and self.baseline is Baseline.FULL:
             q, C, kind = np.asarray(registered[0], float)[:2], np.asarray(registered[1], float)[:2, :2], \
                 Corrector.REGISTRATION
+            self._measure_drift(int(t_capture_ns), pc, q, C)
             C = C + self.conf.registration_floor_m**2 * np.eye(2)
         self._guess = (q.copy(), C.copy(), pc.copy(), int(t_capture_ns))
         self.window.append(_Kf(t_capture_ns, pc, q.copy(), C.copy()))
@@ -364,6 +417,9 @@ class Fusion:
         self.window.clear()
         self._p_last = None
         self._guess = None
+        self._last_fix = None  # a new odom frame (and a new VIO's scale): the drift is measured afresh
+        self._drift_samples.clear()
+        self.drift_frac = float(self.conf.ekf.drift_frac)
         if self.baseline in (Baseline.VPR_ONLY,):
             return
         self.alignment = None
@@ -424,13 +480,15 @@ class Fusion:
         self._disagreements = 0
         self.alignment = al
         if self.conf.anchored_updates:
-            self._count(Corrector.ANCHORED, self.ekf.update(z, R, gated=True, common_var=common).accepted)
+            self._count(Corrector.ANCHORED, self.ekf.update(z, R, gated=True, common_var=common,
+                                                            rebase=False).accepted)
 
     def _anchor(self, al: Alignment, z: F64, R: F64, t_ns: int) -> None:
         if self.ekf is not None:
             self.counts.reanchors += 1
         self.alignment = al
         self.ekf = PositionEkf(z, R + 1e-6 * np.eye(2), self.conf.ekf)
+        self.ekf.set_drift_frac(self.drift_frac)
         self.status = FixStatus.ALIGNED
         self._rejections = 0
         self._disagreements = 0
@@ -443,7 +501,12 @@ class Fusion:
         d = self._now_odom(p_capture) - p_capture
         z, R = shift_observation(en, cov, d, self.alignment.yaw, self.alignment.cov[0, 0],
                                  self._q_d(d))
-        res = self.ekf.update(z, R, gated=True, common_var=self.blind_var_since(t_capture_ns))
+        # The odometry's drift along d is in the carried observation and, as far as the state was propagated
+        # along the same d since its last update, in the state too: that shared part tells the update nothing
+        # (left out of the gain, kept in P, as the blind drift).
+        shared = min((self.drift_frac * float(np.linalg.norm(d[:2]))) ** 2, self.ekf.drift_var())
+        res = self.ekf.update(z, R - shared * np.eye(2), gated=True,
+                              common_var=self.blind_var_since(t_capture_ns) + shared)
         self._count(kind, res.accepted)
         # A rejected observation of a frame the VIO could not track (black, blurred) is no evidence against
         # the alignment: it does not count towards ``lost``.

@@ -34,7 +34,7 @@ from runtime.errors import ConfigError, LocalizationError
 from runtime.frames import R_to_quat_wxyz, quat_wxyz_to_R, rot_z
 from runtime.localize.fusion import Baseline, FusedState, Fusion, FusionConf
 from runtime.localize.keyframes import KeyframeConf, KeyframeSelector
-from runtime.localize.worker import QueryWorker
+from runtime.localize.worker import Durations, QueryWorker
 from runtime.output import TrajectoryRow, TrajectoryWriter, read_retrievals, write_run_json
 from runtime.pack.format import TILE_IMAGES
 from runtime.types import F64, FixStatus, VioStatus
@@ -492,7 +492,7 @@ def _run(conf: PipelineConf, inputs: RunInputs, spec: Any, source: Any, pack: An
     if frame_latency.n:
         timings["frame_latency"] = frame_latency.summary()
     if worker is not None:
-        timings["vpr_query"] = _pct(worker.stats.busy_s)
+        timings["vpr_query"] = worker.stats.busy_s.summary()
     doc.update(
         complete=True,
         interrupted=interrupted,
@@ -658,39 +658,7 @@ class _Gap:
         return T
 
 
-class _Stat:
-    """Streaming summary of durations (seconds) in bounded memory: exact count, mean and maximum; percentiles
-    from a histogram of 1 % wide bins from 1 us to about 20 minutes (so within 1 %, rounded up)."""
-
-    _LO = 1e-6
-    _STEP = math.log(1.01)
-    _BINS = 2100
-
-    def __init__(self) -> None:
-        self.n = 0
-        self.total = 0.0
-        self.max = 0.0
-        self.counts = np.zeros(self._BINS, np.int64)
-
-    def add(self, v: float) -> None:
-        v = float(v)
-        if not math.isfinite(v):
-            return
-        self.n += 1
-        self.total += v
-        self.max = max(self.max, v)
-        k = 0 if v <= self._LO else min(self._BINS - 1, int(math.log(v / self._LO) / self._STEP) + 1)
-        self.counts[k] += 1
-
-    def percentile(self, q: float) -> float:
-        if self.n == 0:
-            return math.nan
-        k = int(np.searchsorted(np.cumsum(self.counts), max(1.0, q / 100.0 * self.n)))
-        return min(self._LO * math.exp(k * self._STEP), self.max)
-
-    def summary(self) -> dict[str, float]:
-        return {"n": self.n, "mean_ms": self.total / max(self.n, 1) * 1e3, "p50_ms": self.percentile(50) * 1e3,
-                "p90_ms": self.percentile(90) * 1e3, "p99_ms": self.percentile(99) * 1e3, "max_ms": self.max * 1e3}
+_Stat = Durations  # the streaming duration summary (bounded memory), shared with the VPR worker
 
 
 class _OdometryLog:
@@ -888,14 +856,6 @@ def registration_yaw_map_odom(extra: dict[str, Any], R_odom_body: F64) -> float 
     yaw_map_body = float(yaw_used) - math.radians(float(corr))
     yaw_odom_body = math.atan2(R_odom_body[1, 0], R_odom_body[0, 0])
     return math.atan2(math.sin(yaw_map_body - yaw_odom_body), math.cos(yaw_map_body - yaw_odom_body))
-
-
-def _pct(v: list[float]) -> dict[str, float]:
-    if not v:
-        return {"n": 0}
-    a = np.asarray(v) * 1e3
-    return {"n": len(a), "mean_ms": float(a.mean()), "p50_ms": float(np.percentile(a, 50)),
-            "p90_ms": float(np.percentile(a, 90)), "max_ms": float(a.max())}
 
 
 def _row(pack: Any, st: Any, T_odom_body: F64) -> TrajectoryRow:

@@ -14,6 +14,7 @@ discarded, and the keyframes waiting behind it are dropped (counted in ``stats.d
 
 from __future__ import annotations
 
+import math
 import queue
 import threading
 import time
@@ -21,8 +22,51 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
 
+import numpy as np
+
 K = TypeVar("K")
 R = TypeVar("R")
+
+
+class Durations:
+    """Streaming summary of durations (seconds) in bounded memory: exact count, mean and maximum; percentiles
+    from a histogram of 1 % wide bins from 1 us to about 20 minutes (so within 1 %, rounded up). A flight of
+    any length keeps the same 17 kB per summary (a list of samples grew by one float per keyframe)."""
+
+    _LO = 1e-6
+    _STEP = math.log(1.01)
+    _BINS = 2100
+
+    def __init__(self) -> None:
+        self.n = 0
+        self.total = 0.0
+        self.max = 0.0
+        self.counts = np.zeros(self._BINS, np.int64)
+
+    def add(self, v: float) -> None:
+        v = float(v)
+        if not math.isfinite(v):
+            return
+        self.n += 1
+        self.total += v
+        self.max = max(self.max, v)
+        k = 0 if v <= self._LO else min(self._BINS - 1, int(math.log(v / self._LO) / self._STEP) + 1)
+        self.counts[k] += 1
+
+    def __len__(self) -> int:
+        return self.n
+
+    def percentile(self, q: float) -> float:
+        if self.n == 0:
+            return math.nan
+        k = int(np.searchsorted(np.cumsum(self.counts), max(1.0, q / 100.0 * self.n)))
+        return min(self._LO * math.exp(k * self._STEP), self.max)
+
+    def summary(self) -> dict[str, float]:
+        if self.n == 0:
+            return {"n": 0}
+        return {"n": self.n, "mean_ms": self.total / self.n * 1e3, "p50_ms": self.percentile(50) * 1e3,
+                "p90_ms": self.percentile(90) * 1e3, "p99_ms": self.percentile(99) * 1e3, "max_ms": self.max * 1e3}
 
 
 @dataclass
@@ -32,8 +76,8 @@ class WorkerStats:
     done: int = 0
     failed: int = 0
     restarts: int = 0  # worker threads replaced after dying or stalling
-    latency_s: list[float] = field(default_factory=list)  # submit -> result ready (wall clock)
-    busy_s: list[float] = field(default_factory=list)  # query compute time
+    latency_s: Durations = field(default_factory=Durations)  # submit -> result ready (wall clock)
+    busy_s: Durations = field(default_factory=Durations)  # query compute time
 
 
 @dataclass(frozen=True)
@@ -159,8 +203,8 @@ class QueryWorker(Generic[K, R]):
             res, err = None, f"{type(exc).__name__}: {exc}"
         t2 = time.perf_counter()
         with self._lock:
-            self.stats.busy_s.append(t2 - t1)
-            self.stats.latency_s.append(t2 - t0)
+            self.stats.busy_s.add(t2 - t1)
+            self.stats.latency_s.add(t2 - t0)
             if err is None:
                 self.stats.done += 1
             else:

@@ -13,9 +13,18 @@ Factors per keyframe k (a fixed-lag factor graph in the sense of the FoundLoc pa
   (is marginalised) one lag after it was last seen (``LandmarkWindow.LAST_SEEN``, the default), or with
   its oldest observing keyframe (``OLDEST_KEYFRAME``, preset ``realtime``: the marginal prior stays on poses
   only and sparse, see ``Backend._landmark_stamp``; a longer track restarts as a new landmark);
-- altitude: ``z(X[k]) = z_ground + range * cos(tilt)`` (rangefinder over near-flat ground, ``z_ground``
-  fixed at initialisation) or ``z = baro - baro_0`` (barometer), as a ``GPSFactor`` whose horizontal
-  sigmas are effectively infinite.
+- the ground chain (``BackendConf.ground_factors``, default; see ``_ground_step``): a point ``G[k]`` per
+  keyframe where the rangefinder's beam (body -z) meets the ground, a ``BearingRangeFactor3D(X[k], G[k])``
+  with the measured range, a random walk of the ground's height from ``G[k-1]`` over the distance flown
+  (near-flat ground), and each new landmark tied in height to ``G[k]`` (Huber, ``ground_relief_sigma_m``).
+  This is what makes the range a *scale* measurement: it fixes the camera's height over the tracked
+  ground points. The earlier model, a ``GPSFactor`` on ``z(X[k]) = z_ground + range * cos(tilt)`` (still
+  used with ``ground_factors`` off), fixed only the camera's z, left the landmarks free in height, so the
+  scale came from the IMU alone: measured on a 1 km lawnmower at 80 m, the landmarks settled 6 m above the
+  true ground and the speed was 8 % short along the straight legs (scale error 4.1 %, now 0.1 %);
+- barometer, when there is no rangefinder: ``z(X[k]) = baro - baro_0`` as a ``GPSFactor`` whose horizontal
+  sigmas are effectively infinite; the ground chain (started at the baro's height over the take-off
+  ground) then carries the ground's height between keyframes.
 
 The window is a ``BatchFixedLagSmoother`` (Levenberg-Marquardt over the window, marginalisation of
 everything older than ``lag_s`` into a Gaussian prior), so the cost per keyframe stays bounded.
@@ -42,7 +51,7 @@ from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import B, L, V, X
+from gtsam.symbol_shorthand import B, G, L, V, X
 from numpy.typing import NDArray
 
 from runtime.camera import PinholeRadTan
@@ -83,6 +92,10 @@ class Backend:
         self.cal = gtsam.Cal3_S2(camera.fu, camera.fv, 0.0, camera.cu, camera.cv)
         self.body_P_cam = gtsam.Pose3(camera.T_body_cam_matrix)
         bc = conf.backend
+        self._relief_noise = gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Huber.Create(bc.huber_k),
+            gtsam.noiseModel.Diagonal.Sigmas(np.array([1e4, 1e4, bc.ground_relief_sigma_m])))
+        self._ground = False
         self.pix_noise = gtsam.noiseModel.Robust.Create(
             gtsam.noiseModel.mEstimator.Huber.Create(bc.huber_k), gtsam.noiseModel.Isotropic.Sigma(2, bc.pixel_sigma))
         lm = gtsam.LevenbergMarquardtParams()
@@ -95,7 +108,10 @@ class Backend:
 
     # --- lifecycle ----------------------------------------------------------------------------------
     def start(self, t_ns: int, T_odom_body: F64, v_odom: F64, v_sigma: float, tilt_sigma: float,
-              bias_gyro: F64, z_ground: float | None, pos_sigma: float = 1e-3, yaw_sigma: float = 1e-3) -> KfState:
+              bias_gyro: F64, z_ground: float | None, pos_sigma: float = 1e-3, yaw_sigma: float = 1e-3,
+              ground_sigma: float | None = 1.0) -> KfState:
+        """A new window at ``T_odom_body``. ``z_ground``: the ground height under it (odometry frame) when known;
+        with ``ground_sigma`` (m) it starts the ground chain (``BackendConf.ground_factors``), None: no chain."""
         c = self.conf
         self.smoother: gtsam.BatchFixedLagSmoother | gtsam.IncrementalFixedLagSmoother
         if c.backend.smoother is Smoother.BATCH:
@@ -131,12 +147,27 @@ class Backend:
         vals.insert(X(0), pose)
         vals.insert(V(0), np.asarray(v_odom, float))
         vals.insert(B(0), bias)
-        self._update(g, vals, {X(0): 0.0, V(0): 0.0, B(0): 0.0})
+        stamps = {X(0): 0.0, V(0): 0.0, B(0): 0.0}
+        self._ground = c.backend.ground_factors and z_ground is not None and ground_sigma is not None
+        if self._ground:
+            assert z_ground is not None and ground_sigma is not None
+            p = pose.translation()
+            vals.insert(G(0), np.array([p[0], p[1], z_ground]))
+            g.add(gtsam.PriorFactorPoint3(G(0), np.array([p[0], p[1], z_ground]),
+                                          gtsam.noiseModel.Diagonal.Sigmas(np.array([1e4, 1e4, ground_sigma]))))
+            self._add_footprint(0, pose, None, z_ground, g)
+            stamps[G(0)] = 0.0
+        self._update(g, vals, stamps)
         self.started = True
         self.pose, self.vel, self.bias = pose, np.asarray(v_odom, float), bias
         self.kf_pose[0] = pose
         self.cov = np.diag([tilt_sigma**2, tilt_sigma**2, yaw_sigma**2] + [pos_sigma**2] * 3)
         return self._state(t_ns, 0)
+
+    @property
+    def ground_chain(self) -> bool:
+        """Whether the window carries the ground chain (``_ground_step``)."""
+        return self._ground
 
     def add_initial_tracks(self, tracks: FrameTracks) -> None:
         """Observations of the first keyframe (landmarks are made once a second keyframe sees them)."""
@@ -202,12 +233,16 @@ class Backend:
                 [ba_sigma * math.sqrt(n_per_lag)] * 3
                 + [c.imu.gyro_bias_sigma * math.sqrt(n_per_lag)] * 3))))
         p = pose_pred.translation()
-        if range_m is not None and self.z_ground is not None and math.isfinite(range_m):
+        has_range = range_m is not None and math.isfinite(range_m)
+        if self._ground:
+            self._ground_step(k, ts, pose_pred, range_m if has_range else None, g, vals, stamps)
+        elif has_range and self.z_ground is not None:
+            assert range_m is not None
             cos_tilt = float(pose_pred.rotation().matrix()[2, 2])
             z = self.z_ground + range_m * cos_tilt
             g.add(gtsam.GPSFactor(X(k), np.array([p[0], p[1], z]),
                                   gtsam.noiseModel.Diagonal.Sigmas(np.array([1e4, 1e4, bc.range_sigma_m]))))
-        elif baro_z is not None and math.isfinite(baro_z):
+        if not has_range and baro_z is not None and math.isfinite(baro_z):
             g.add(gtsam.GPSFactor(X(k), np.array([p[0], p[1], baro_z]),
                                   gtsam.noiseModel.Diagonal.Sigmas(np.array([1e4, 1e4, bc.baro_sigma_m]))))
         self.kf_t[k] = t_ns
@@ -222,6 +257,8 @@ class Backend:
         self.pose = est.atPose3(X(k))
         self.vel = np.asarray(est.atVector(V(k)))
         self.bias = est.atConstantBias(B(k))
+        if self._ground and est.exists(G(k)):
+            self.z_ground = float(est.atPoint3(G(k))[2])  # the latest ground height, for AGL consumers
         for kk in list(self.kf_pose):
             if est.exists(X(kk)):
                 self.kf_pose[kk] = est.atPose3(X(kk))
@@ -231,6 +268,47 @@ class Backend:
         self.cov = self._covariance(est, k, pim)
         self._forget(ts)
         return self._state(t_ns, k, n_visual)
+
+    def _add_footprint(self, k: int, pose: gtsam.Pose3, range_m: float | None, z_ground: float,
+                       g: gtsam.NonlinearFactorGraph) -> None:
+        """``G[k]`` is where the rangefinder's beam (body -z) meets the ground: a bearing-range factor from
+        ``X[k]``. Without a range the bearing alone (with a free range) keeps ``G[k]`` under the body, so
+        that its horizontal position is well conditioned while its height comes from the chain."""
+        bc = self.conf.backend
+        if range_m is None:
+            range_m, sigma_r = max(float(pose.translation()[2]) - z_ground, 1.0), 1e3
+        else:
+            sigma_r = bc.range_sigma_m
+        g.add(gtsam.BearingRangeFactor3D(X(k), G(k), gtsam.Unit3(np.array([0.0, 0.0, -1.0])), float(range_m),
+                                         gtsam.noiseModel.Diagonal.Sigmas(np.array(
+                                             [bc.range_bearing_sigma_rad] * 2 + [sigma_r]))))
+
+    def _ground_step(self, k: int, ts: float, pose: gtsam.Pose3, range_m: float | None,
+                     g: gtsam.NonlinearFactorGraph, vals: gtsam.Values, stamps: dict[int, float]) -> None:
+        """The ground chain at keyframe ``k``: ``G[k]`` under the body (``_add_footprint``), its height a
+        random walk from ``G[k-1]`` over the distance flown (near-flat ground), and (``_add_visual``) every
+        landmark made at ``k`` tied to it in height. Through these the rangefinder measures the camera's height
+        over the landmarks, i.e. the scale of the visual structure; a range on the camera's z alone does not
+        (measured on a 1 km lawnmower at 80 m: the landmarks settled 6 m above the true ground and the speed
+        was 8 % short along the straight legs, where the IMU does not observe the scale). A barometer (no
+        rangefinder) gets the same from the chain: the ground's height is remembered while the baro pins
+        the camera's."""
+        bc = self.conf.backend
+        prev = self.kf_pose.get(k - 1)
+        lin = self.smoother.getLinearizationPoint()
+        z_prev = float(lin.atPoint3(G(k - 1))[2]) if lin.exists(G(k - 1)) else self.z_ground
+        assert z_prev is not None
+        R = pose.rotation().matrix()
+        p = pose.translation()
+        guess = p + R @ np.array([0.0, 0.0, -range_m]) if range_m is not None else np.array([p[0], p[1], z_prev])
+        vals.insert(G(k), guess)
+        stamps[G(k)] = ts
+        self._add_footprint(k, pose, range_m, z_prev, g)
+        if lin.exists(G(k - 1)) and prev is not None:
+            step = float(np.linalg.norm((p - prev.translation())[:2]))
+            sz = math.hypot(bc.ground_step_sigma_m, bc.ground_slope * step)
+            g.add(gtsam.BetweenFactorPoint3(G(k - 1), G(k), np.zeros(3),
+                                            gtsam.noiseModel.Diagonal.Sigmas(np.array([1e4, 1e4, sz]))))
 
     def _add_visual(self, k: int, ts: float, tracks: FrameTracks, g: gtsam.NonlinearFactorGraph,
                     vals: gtsam.Values, stamps: dict[int, float]) -> int:
@@ -274,6 +352,9 @@ class Backend:
             for kk, u in obs:
                 g.add(gtsam.GenericProjectionFactorCal3_S2(u, self.pix_noise, X(kk), L(j), self.cal, self.body_P_cam))
                 n += 1
+            if self._ground:
+                # a new landmark lies on the ground under this keyframe (near-flat ground, Huber for what is not)
+                g.add(gtsam.BetweenFactorPoint3(G(k), L(j), np.zeros(3), self._relief_noise))
         for tid in [t for t in self.tracks if t not in seen]:
             del self.tracks[tid]  # the frontend lost it; its landmark stays until marginalised
         return n

@@ -85,8 +85,7 @@ class ImuConf:
     min_gyro_walk: float = 1e-5
     min_acc_walk: float = 1e-4
     # Offline accelerometer-bias calibration (body frame, m/s^2). None: the flight's own calibration when
-    # it records one (imu0/sensor.yaml ``accelerometer_bias``, else flight.yaml ``imu_biases``, see
-    # ``pipeline.conf_for_flight``), otherwise zero.
+    # it records one (imu0/sensor.yaml ``accelerometer_bias``, see ``pipeline.flight_acc_bias``), otherwise zero.
     acc_bias_calib: tuple[float, float, float] | None = None
     acc_bias_sigma: float = 0.05  # m/s^2: spread of an uncalibrated bias about zero (MEMS turn-on bias)
     acc_bias_calib_sigma: float = 0.01  # m/s^2: residual uncertainty once calibrated (temperature, ageing)
@@ -110,6 +109,14 @@ class BackendConf:
     max_iterations: int = 8
     range_sigma_m: float = 0.3
     baro_sigma_m: float = 1.5
+    # Ground under the keyframes (``Backend._ground_step``): the rangefinder's footprint G[k] ties the range to the
+    # landmarks, which is what makes it a scale measurement (see runtime/vio/backend.py); off, the range (or
+    # baro) only pins the camera's z and the scale comes from the IMU alone (measured: 4 % off along straight legs)
+    ground_factors: bool = True
+    ground_relief_sigma_m: float = 2.0  # a new landmark's height about the ground under its keyframe (Huber)
+    ground_slope: float = 0.05  # terrain-height change per metre travelled between keyframes (1 sigma)
+    ground_step_sigma_m: float = 0.05  # floor of that change per keyframe
+    range_bearing_sigma_rad: float = 0.02  # rangefinder beam direction about body -z
     min_landmark_views: int = 2
     min_parallax_deg: float = 0.5
     max_reproj_px: float = 4.0
@@ -166,6 +173,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     # real time at 24 Hz 640x512 on 2 cores (bench/realtime.py); drift measured on 60 s 24 Hz flights is the
     # default's (0.08 % / 0.32 %), but it is less accurate on low-rate, low-resolution cameras
     "realtime": {"backend": {"landmark_window": "oldest-keyframe"}},
+    # the range (or baro) on the camera's z only, the landmarks free in height: for A/B against the ground chain
+    "no_ground": {"backend": {"ground_factors": False}},
 }
 
 

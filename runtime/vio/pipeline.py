@@ -149,7 +149,8 @@ class VioEstimator:
                 and np.isfinite(T).all() and np.isfinite(v).all():
             z_ground = self.backend.z_ground
             try:
-                new_kf = self.backend.start(t_ns, T, v, 1.0, 0.02, kf.bias_gyro, z_ground, 1e-3, 1e-3)
+                new_kf = self.backend.start(t_ns, T, v, 1.0, 0.02, kf.bias_gyro, z_ground, 1e-3, 1e-3,
+                                            1.0 if self.backend.ground_chain else None)
                 self.backend.add_initial_tracks(self._prev_tracks)
                 self._last_kf = new_kf
                 self._pim = gtsam.PreintegratedCombinedMeasurements(
@@ -263,7 +264,8 @@ class VioEstimator:
             T0 = make_T(res.R_odom_body, np.zeros(3))
             v0, v_sigma, tilt_sigma, bg = res.v_odom, res.v_sigma, res.tilt_sigma, res.gyro_bias
             pos_sigma, yaw_sigma = 1e-3, 1e-3
-        z_ground = None
+        z_ground: float | None = None
+        ground_sigma: float | None = None  # starts the ground chain (Backend.start)
         baro = self._recent(self._baro, t_ns)
         agl_baro = baro - c.init.baro_ground_m if baro is not None and c.init.baro_agl else None
         if not res.static and rng is None and self._resume is None and agl_baro is not None and agl_baro > 2.0:
@@ -274,12 +276,16 @@ class VioEstimator:
             v0 = v
             v_sigma = float(np.linalg.norm(v)) * c.init.baro_agl_rel_sigma + 0.5
             z_ground = float(T0[2, 3]) - agl_baro
+            ground_sigma = agl_baro * c.init.baro_agl_rel_sigma
         elif not res.static and rng is None and self._resume is None:
             # in motion with no rangefinder: visual-inertial alignment over a window of flow
             solved = self._align_step(t_ns, tracks, R_cur_prev, t_prev, res.R_odom_body)
             if solved is None:
                 return None
+            # no ground chain on the alignment's height: measured, it held that height's error (scale 1.95 % for
+            # 0.42 % on the accelerating start of tests/test_vio_pipeline.py) where the IMU would correct it
             T0, v0, v_sigma, z_ground = solved
+            ground_sigma = None
             tilt_sigma = 0.03
         elif not res.static and rng is not None:
             v = self._flow_velocity(tracks, R_cur_prev, t_ns, t_prev, T0, rng * float(T0[2, 2]))
@@ -287,9 +293,10 @@ class VioEstimator:
                 v0, v_sigma = v, 1.0
         if rng is not None:
             z_ground = float(T0[2, 3] - rng * T0[2, 2])
+            ground_sigma = c.backend.range_sigma_m
         if baro is not None:
             self._baro0 = baro - float(T0[2, 3])
-        kf = self.backend.start(t_ns, T0, v0, v_sigma, tilt_sigma, bg, z_ground, pos_sigma, yaw_sigma)
+        kf = self.backend.start(t_ns, T0, v0, v_sigma, tilt_sigma, bg, z_ground, pos_sigma, yaw_sigma, ground_sigma)
         self.backend.add_initial_tracks(tracks)
         self._last_kf = kf
         self._resume = None
@@ -419,9 +426,11 @@ def conf_for_flight(conf: VioConf, flight: Any) -> VioConf:
 def flight_acc_bias(flight: Any) -> tuple[float, float, float] | None:
     """The flight's offline accelerometer-bias calibration in the body frame, or None when it has none.
 
-    Looked up in ``mav0/imu0/sensor.yaml`` (an optional ``accelerometer_bias: [x, y, z]`` in m/s^2, IMU
-    frame: where a calibration tool would put it), then in ``flight.yaml`` (``imu_biases.accel_const_mps2``,
-    IMU frame, as ``mapbuild simulate`` records the constant bias a calibration would remove)."""
+    Looked up in the IMU spec of a sensor source (``--imu-yaml``), then in ``mav0/imu0/sensor.yaml`` (an
+    optional ``accelerometer_bias: [x, y, z]`` in m/s^2, IMU frame: where a calibration tool puts it, and where
+    ``mapbuild simulate`` writes its simulated calibration, the true bias plus a calibration error). Never the
+    simulator's record of the *true* bias in ``flight.yaml``: no real flight has that, and a prior on it
+    flatters the VIO."""
     import yaml
 
     from runtime.errors import FlightFormatError
@@ -437,10 +446,6 @@ def flight_acc_bias(flight: Any) -> tuple[float, float, float] | None:
         except (OSError, yaml.YAMLError, AttributeError):
             value = None
         where = f
-    if value is None:
-        biases = (getattr(flight, "metadata", None) or {}).get("imu_biases") or {}
-        value = biases.get("accel_const_mps2") if isinstance(biases, dict) else None
-        where = Path(path or ".") / "flight.yaml"
     if value is None:
         return None
     try:
