@@ -51,6 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
 
     from mapbuild.commands.build import run as build
+    from mapbuild.errors import OutputError
     from mapbuild.simulate import Light, Pattern, Season
     from mapbuild.simulate import run as simulate
     from runtime.commands.eval import evaluate_run, table
@@ -76,16 +77,20 @@ def main(argv: list[str] | None = None) -> int:
     step("2/5 map pack: tiles, RootSIFT vocabulary, VLAD descriptors, index", t0)
     pack = build([ortho], out / "map.fpack", tile_preset="quick", log=lambda m: print(f"        {m}", flush=True))
     flight = out / "flight"
-    if not (flight / "mav0").is_dir():
-        step(f"3/5 simulating a {a.duration_s:.0f} s flight (autumn, low sun; the map is as-mapped)", t0)
-        # A small camera keeps the demo within minutes on 2 cores; the pipeline is resolution-agnostic.
-        simulate({"trajectory": {"pattern": Pattern.EIGHT, "altitude_m": 70.0, "speed_mps": 10.0,
-                                 "duration_s": a.duration_s, "length_m": 10.0 * a.duration_s},
-                  "camera": {"rate_hz": a.camera_hz, "width": 320, "height": 256},
-                  "appearance": {"season": Season.AUTUMN, "light": Light.LOW_SUN}, "seed": 5, "name": "demo"},
-                 ortho, flight)
-    else:
-        step(f"3/5 flight: reusing {flight}", t0)
+    # A small camera keeps the demo within minutes on 2 cores; the pipeline is resolution-agnostic.
+    flight_conf = {"trajectory": {"pattern": Pattern.EIGHT, "altitude_m": 70.0, "speed_mps": 10.0,
+                                  "duration_s": a.duration_s, "length_m": 10.0 * a.duration_s},
+                   "camera": {"rate_hz": a.camera_hz, "width": 320, "height": 256},
+                   "appearance": {"season": Season.AUTUMN, "light": Light.LOW_SUN}, "seed": 5, "name": "demo"}
+    cached = (flight / "mav0").is_dir()
+    step(f"3/5 flight: {'checking the cached' if cached else 'simulating a'} {a.duration_s:.0f} s flight "
+         "(autumn, low sun; the map is as-mapped)", t0)
+    try:
+        simulate(flight_conf, ortho, flight)  # returns at once when the cached flight is this very flight
+    except OutputError:
+        # simulated with other settings, another map or an older simulator: a stale cache, not an answer
+        step("      the cached flight differs from what this simulator would write: simulating it anew", t0)
+        simulate({**flight_conf, "overwrite": True}, ortho, flight)
     step("4/5 foundloc run (kidnapped start; VPR on its own thread)", t0)
     runs = out / "runs"
     full = runs / "foundloc"
