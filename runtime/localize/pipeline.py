@@ -1010,15 +1010,13 @@ class VioOdometry:
 
 def _calibration(source: Any) -> Any:
     """What the VIO configuration reads from a flight (:func:`runtime.vio.pipeline.conf_for_flight`), for any
-    source: a flight folder as it is; a bag or live sensors as their camera and IMU calibration (``--imu-yaml``),
-    the accelerometer-bias calibration passed the way a flight's ``flight.yaml`` records it."""
+    source: a flight folder as it is; a bag or live sensors as their camera and IMU calibration (``--imu-yaml``;
+    its accelerometer-bias calibration travels in the IMU spec, where ``flight_acc_bias`` reads it)."""
     if getattr(source, "flight", None) is not None or hasattr(source, "metadata"):
-        return source  # a flight folder (its sensor.yaml and flight.yaml hold the calibration)
+        return source  # a flight folder (its sensor.yaml holds the calibration)
     import types
 
-    bias = getattr(source.imu, "accelerometer_bias", None)
-    meta = {"imu_biases": {"accel_const_mps2": [float(v) for v in bias]}} if bias is not None else {}
-    return types.SimpleNamespace(camera=source.camera, imu=source.imu, path=None, metadata=meta)
+    return types.SimpleNamespace(camera=source.camera, imu=source.imu, path=None, metadata={})
 
 
 _NO_IMAGE = np.zeros((1, 1, 3), np.uint8)
