@@ -14,9 +14,8 @@ STRIDE = 40.0
 CENTRE = np.array([500_000.0, 4_000_000.0])
 
 
-def _scenario(seed: int, n_frames: int = 1800, speed: float = 8.0, hz: float = 10.0):
-    """Truth in the map (a lawnmower), VIO = truth in a yawed/offset odom frame with a slow drift."""
-    rng = np.random.default_rng(seed)
+def lawnmower_truth(n_frames: int, speed: float = 8.0, hz: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
+    """(t, map positions) of a lawnmower around CENTRE: 300 m legs 60 m apart, flown at ``speed``."""
     t = np.arange(n_frames) / hz
     s = speed * t
     leg = 300.0
@@ -24,7 +23,13 @@ def _scenario(seed: int, n_frames: int = 1800, speed: float = 8.0, hz: float = 1
     u = s - k * (leg + 60)
     x = np.where(u < leg, np.where(k % 2 == 0, u, leg - u), np.where(k % 2 == 0, leg, 0.0))
     y = 60.0 * k + np.where(u < leg, 0.0, u - leg)
-    truth = CENTRE + np.stack([x, y], 1) - 150.0
+    return t, CENTRE + np.stack([x, y], 1) - 150.0
+
+
+def _scenario(seed: int, n_frames: int = 1800, speed: float = 8.0, hz: float = 10.0):
+    """Truth in the map (a lawnmower), VIO = truth in a yawed/offset odom frame with a slow drift."""
+    rng = np.random.default_rng(seed)
+    t, truth = lawnmower_truth(n_frames, speed, hz)
     yaw_odom_map = 1.1
     R = rot_z(-yaw_odom_map)[:2, :2]
     drift = np.cumsum(rng.normal(0, 0.02, (n_frames, 2)), 0)

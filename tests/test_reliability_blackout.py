@@ -18,6 +18,7 @@ import pytest
 from runtime.frames import rot_z
 from runtime.localize.fusion import Fusion, FusionConf
 from runtime.types import FixStatus, VioStatus
+from tests.test_localize_fusion import lawnmower_truth
 
 STRIDE = 40.0
 CENTRE = np.array([500_000.0, 4_000_000.0])
@@ -26,14 +27,7 @@ BLACK = (40.0, 50.0)  # s
 
 
 def _truth(n: int, speed: float = 8.0) -> tuple[np.ndarray, np.ndarray]:
-    t = np.arange(n) / HZ
-    s = speed * t
-    leg = 300.0
-    k = np.floor(s / (leg + 60)).astype(int)
-    u = s - k * (leg + 60)
-    x = np.where(u < leg, np.where(k % 2 == 0, u, leg - u), np.where(k % 2 == 0, leg, 0.0))
-    y = 60.0 * k + np.where(u < leg, 0.0, u - leg)
-    return t, CENTRE + np.stack([x, y], 1) - 150.0
+    return lawnmower_truth(n, speed, HZ)
 
 
 def _blackout_streams(seed: int, v_err: float, a_err: float,
