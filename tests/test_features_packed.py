@@ -82,3 +82,29 @@ def test_int8_copy_is_not_packed() -> None:
     q = int8_extractor(fp32)
     out = q(img)
     assert not q.packed and np.isfinite(out).all()
+
+
+@pytest.mark.parametrize("scale", [1.0, 30.0], ids=["ordinary-scores", "all-scores-very-negative"])
+def test_padded_attention_equals_attention_over_the_real_tokens(scale: float) -> None:
+    """Zero pad keys/values plus the log-sum-exp rescaling give exactly the attention over the real tokens,
+    also where every score is so negative that the rescaling would lose precision (the unpadded fallback)."""
+    from runtime.features.packed import _attention, _flash_with_lse
+
+    assert _flash_with_lse()  # this torch has the kernel, so the padded path is what runs here
+    torch.manual_seed(0)
+    tokens, pad = 37, 11
+    q = torch.randn(2, 3, tokens + pad, 8) * scale
+    k = torch.randn(2, 3, tokens + pad, 8)
+    v = torch.randn(2, 3, tokens + pad, 8)
+    if scale > 1:  # every real key points away from every query: exp(score) underflows against the pads' 1
+        q = q.abs()
+        k = -k.abs()
+    k[:, :, tokens:] = 0
+    v[:, :, tokens:] = 0
+    want = F.scaled_dot_product_attention(q[:, :, :tokens], k[:, :, :tokens], v[:, :, :tokens])
+    got = _attention(q, k, v, tokens)[:, :, :tokens]
+    assert torch.isfinite(got).all()
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    # the plain softmax sum without the correction would be off by Z / (Z + p): the test can fail
+    raw = F.scaled_dot_product_attention(q, k, v)[:, :, :tokens]
+    assert not torch.allclose(raw, want, atol=1e-3)

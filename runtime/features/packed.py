@@ -9,6 +9,13 @@ ops torch's own inductor emits for frozen CPU graphs). The attention stays the f
 ``F.scaled_dot_product_attention``. DINOv2's LayerScale is folded into the weights it follows
 (``diag(gamma) W``, ``gamma * b``): exact in real arithmetic, one rounding apart in bf16.
 
+The token sequence is padded to a multiple of ``_PAD_TOKENS`` because the flash kernel is slow on an odd
+tail (the paper's 224x298 ViT-S/8 input has 1037 tokens: 5.2 ms per layer, against 4.7 ms for 1040 tokens;
+``bench/vpr.py``). The pad rows go through every layer but never reach a real token: their keys and values
+are zeroed before each attention, so each pad key scores exactly 0 and adds ``exp(0) = 1`` to a real
+query's softmax sum, ``Z + p`` instead of ``Z``, and nothing to its weighted sum of values. The kernel's
+log-sum-exp gives ``Z + p``, so the output is rescaled by ``(Z + p) / Z`` (``_attention``).
+
 Same facet as :meth:`runtime.features.vit.VisionTransformer.facet` up to rounding (tested: cosine
 >= 0.9999 per patch in bf16, 1e-5 relative in fp32). :func:`packed_available` says whether this torch
 build has the ops; :class:`~runtime.features.extractor.ViTExtractor` falls back to the plain model where it
@@ -20,6 +27,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import math
 from dataclasses import dataclass
 
 import torch
@@ -30,6 +38,10 @@ from runtime.features.vit import Block, Facet, LayerScale, Mlp, SwiGLU, VisionTr
 log = logging.getLogger(__name__)
 
 _TOKENS_HINT = 1024  # oneDNN's M hint for the packing: any M works, this only picks the blocking
+_PAD_TOKENS = 16  # token count rounded up to this (see the module docstring)
+# Rescaling by (Z + p) / Z loses precision as Z/(Z + p) falls (Z: a query's softmax sum over the real keys,
+# about 1 or more in any trained or random ViT); below this the block runs unpadded instead.
+_MIN_KEEP = 1e-3
 
 
 @functools.cache
@@ -44,6 +56,33 @@ def packed_available() -> bool:
     except (AttributeError, RuntimeError) as exc:  # ops missing from the build, or no oneDNN kernel here
         log.info("oneDNN packed linear ops unavailable (%s); the ViT runs unpacked", exc)
         return False
+
+
+@functools.cache
+def _flash_with_lse() -> bool:
+    """Whether SDPA's CPU flash kernel, which also returns the log-sum-exp, is callable here."""
+    try:
+        q = torch.zeros(1, 1, 2, 4)
+        out, lse = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu(q, q, q)
+        return bool(torch.allclose(lse, torch.full_like(lse, math.log(2.0))))
+    except (AttributeError, RuntimeError) as exc:
+        log.info("SDPA's CPU flash kernel is not callable (%s); the ViT's tokens are not padded", exc)
+        return False
+
+
+def _attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, tokens: int) -> torch.Tensor:
+    """softmax(q k^T / sqrt(d)) v over the first ``tokens`` keys, where the keys and values after them are
+    zero (module docstring). The rows of the pad queries are left unscaled: nothing reads them."""
+    pad = q.shape[2] - tokens
+    if pad == 0:
+        return F.scaled_dot_product_attention(q, k, v)
+    out, lse = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu(q, k, v)
+    keep = -torch.expm1(math.log(pad) - lse[:, :, :tokens])  # Z / (Z + p), from lse = log(Z + p)
+    if float(keep.min()) < _MIN_KEEP:  # rare: this attention on the real tokens alone
+        real = F.scaled_dot_product_attention(q[:, :, :tokens], k[:, :, :tokens], v[:, :, :tokens])
+        return F.pad(real, (0, 0, 0, pad))
+    out[:, :, :tokens] *= keep.reciprocal().unsqueeze(-1).to(out.dtype)
+    return out
 
 
 @dataclass(frozen=True)
@@ -91,11 +130,14 @@ class _PackedBlock:
             self.fc1 = _Linear.pack(mlp.fc1.weight, mlp.fc1.bias)
             self.fc2 = _Linear.pack(mlp.fc2.weight, mlp.fc2.bias, g2)
 
-    def __call__(self, x: torch.Tensor, batch: int) -> torch.Tensor:
+    def __call__(self, x: torch.Tensor, batch: int, tokens: int) -> torch.Tensor:
+        """``batch`` sequences of ``rows / batch`` rows each, of which the first ``tokens`` are real."""
         rows, c = x.shape
         n = rows // batch
-        qkv = self.qkv(self.norm1(x)).view(batch, n, 3, self.heads, c // self.heads).permute(2, 0, 3, 1, 4)
-        a = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2]).transpose(1, 2).reshape(rows, c)
+        qkv = self.qkv(self.norm1(x)).view(batch, n, 3, self.heads, c // self.heads)
+        qkv[:, tokens:, 1:] = 0  # the pad keys and values (see _attention)
+        q, k, v = qkv.permute(2, 0, 3, 1, 4)
+        a = _attention(q, k, v, tokens).transpose(1, 2).reshape(rows, c)
         x = self.proj.add(a, x)
         h = self.norm2(x)
         if self.swiglu:
@@ -130,11 +172,14 @@ class PackedViT:
         """(B, patches, C) facet of a normalised (B, 3, H, W) batch; call under ``torch.inference_mode``."""
         t = self.model.tokens(x)
         b, n, c = t.shape
-        rows = t.reshape(b * n, c)
+        padded = -(-n // _PAD_TOKENS) * _PAD_TOKENS if _flash_with_lse() else n
+        if padded != n:
+            t = torch.cat([t, t.new_zeros(b, padded - n, c)], 1)
+        rows = t.reshape(b * padded, c)
         for blk in self.blocks:
-            rows = blk(rows, b)
-        out = self.last_block(rows, b) if self.last_block is not None else self.last_qkv(self.last_norm(rows))
-        return out.view(b, n, c)[:, self.model.num_prefix_tokens :]
+            rows = blk(rows, b, n)
+        out = self.last_block(rows, b, n) if self.last_block is not None else self.last_qkv(self.last_norm(rows))
+        return out.view(b, padded, c)[:, self.model.num_prefix_tokens : n]
 
 
 __all__ = ["PackedViT", "packed_available"]
