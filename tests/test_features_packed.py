@@ -102,7 +102,7 @@ def test_padded_attention_equals_attention_over_the_real_tokens(scale: float) ->
     k[:, :, tokens:] = 0
     v[:, :, tokens:] = 0
     want = F.scaled_dot_product_attention(q[:, :, :tokens], k[:, :, :tokens], v[:, :, :tokens])
-    got = _attention(q, k, v, tokens)[:, :, :tokens]
+    got = _attention(q, k, v, tokens)[:, :tokens].transpose(1, 2)  # (B, n, heads, d) -> SDPA's layout
     assert torch.isfinite(got).all()
     torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
     # the plain softmax sum without the correction would be off by Z / (Z + p): the test can fail

@@ -72,17 +72,22 @@ def _flash_with_lse() -> bool:
 
 def _attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, tokens: int) -> torch.Tensor:
     """softmax(q k^T / sqrt(d)) v over the first ``tokens`` keys, where the keys and values after them are
-    zero (module docstring). The rows of the pad queries are left unscaled: nothing reads them."""
+    zero (module docstring), as (B, n, heads, d): the layout the projection reads. The rows of the pad
+    queries are left unscaled (nothing reads them)."""
     pad = q.shape[2] - tokens
     if pad == 0:
-        return F.scaled_dot_product_attention(q, k, v)
+        return F.scaled_dot_product_attention(q, k, v).transpose(1, 2)
     out, lse = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu(q, k, v)
-    keep = -torch.expm1(math.log(pad) - lse[:, :, :tokens])  # Z / (Z + p), from lse = log(Z + p)
-    if float(keep.min()) < _MIN_KEEP:  # rare: this attention on the real tokens alone
+    scale = torch.expm1(math.log(pad) - lse).neg_().reciprocal_()  # (Z + p) / Z, from lse = log(Z + p)
+    scale[:, :, tokens:] = 1.0
+    if float(scale.max()) > 1.0 / _MIN_KEEP:  # rare: this attention on the real tokens alone
         real = F.scaled_dot_product_attention(q[:, :, :tokens], k[:, :, :tokens], v[:, :, :tokens])
-        return F.pad(real, (0, 0, 0, pad))
-    out[:, :, :tokens] *= keep.reciprocal().unsqueeze(-1).to(out.dtype)
-    return out
+        return F.pad(real, (0, 0, 0, pad)).transpose(1, 2)
+    b, h, n, d = out.shape
+    # one pass: the rescaling and the transpose into the projection's layout (a mixed-dtype mul would
+    # make a second pass, so the scale is rounded to the output's dtype: bf16 error 2^-9, as the output's)
+    rows = torch.empty(b, n, h, d, dtype=out.dtype)
+    return torch.mul(out.transpose(1, 2), scale.to(out.dtype).transpose(1, 2).unsqueeze(-1), out=rows)
 
 
 @dataclass(frozen=True)
@@ -137,7 +142,7 @@ class _PackedBlock:
         qkv = self.qkv(self.norm1(x)).view(batch, n, 3, self.heads, c // self.heads)
         qkv[:, tokens:, 1:] = 0  # the pad keys and values (see _attention)
         q, k, v = qkv.permute(2, 0, 3, 1, 4)
-        a = _attention(q, k, v, tokens).transpose(1, 2).reshape(rows, c)
+        a = _attention(q, k, v, tokens).reshape(rows, c)
         x = self.proj.add(a, x)
         h = self.norm2(x)
         if self.swiglu:
