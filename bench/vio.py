@@ -23,8 +23,10 @@ barometer gives the initial height), ``none`` (camera and IMU only: the flow-ine
 manoeuvre). Synthetic flights have no barometer, so ``baro`` equals ``none`` there. ``init_s`` is the
 time from the first frame to the first TRACKING estimate.
 
-Frames per second: CPU time of the estimator alone (``time.process_time`` around ``feed_frame``,
-one thread), image decoding and rendering excluded.
+Frames per second: the estimator alone (around ``feed_frame``; image decoding and rendering excluded) on one
+core: OpenCV, BLAS and OpenMP are held to one thread (GTSAM's wheel has no TBB). ``fps`` is from the process's
+CPU time (``time.process_time``: what a loaded or hyper-threaded machine distorts least), ``fps_wall`` from the
+wall clock (the real-time budget, faithful only on an idle machine).
 
     python bench/vio.py --quick
     python bench/vio.py --flights /path/flight1 /path/flight2
@@ -54,7 +56,10 @@ from typing import Any
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
+import cv2  # noqa: E402
 import numpy as np  # noqa: E402
+
+cv2.setNumThreads(1)  # one core: OpenCV's worker threads would add CPU time to the estimator's (KLT, RANSAC)
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -122,7 +127,7 @@ def _local_scale_pct(t_ns: np.ndarray, est: np.ndarray, gt: np.ndarray, window_s
 def _evaluate(cam: PinholeRadTan, conf: Any, events: Iterator[tuple[str, int, Any]], truth: Any) -> dict[str, Any]:
     vio = VioEstimator(cam, conf)
     est, gt, t_est = [], [], []
-    cpu = 0.0
+    cpu = wall = 0.0
     n_frames = 0
     t_first: int | None = None
     t_track: int | None = None
@@ -134,9 +139,10 @@ def _evaluate(cam: PinholeRadTan, conf: Any, events: Iterator[tuple[str, int, An
         elif kind == "baro":
             vio.feed_baro(t, payload)
         else:
-            c0 = time.process_time()
+            c0, w0 = time.process_time(), time.perf_counter()
             e = vio.feed_frame(t, payload)
             cpu += time.process_time() - c0
+            wall += time.perf_counter() - w0
             n_frames += 1
             t_first = t if t_first is None else t_first
             if t_track is None and e.status is VioStatus.TRACKING:
@@ -145,7 +151,8 @@ def _evaluate(cam: PinholeRadTan, conf: Any, events: Iterator[tuple[str, int, An
                 est.append(e.T_odom_body[:3, 3])
                 gt.append(truth(t))
                 t_est.append(t)
-    row: dict[str, Any] = {"frames": n_frames, "fps": n_frames / max(cpu, 1e-9), "resets": vio.stats.resets,
+    row: dict[str, Any] = {"frames": n_frames, "fps": n_frames / max(cpu, 1e-9), "fps_wall": n_frames / max(wall, 1e-9),
+                           "resets": vio.stats.resets,
                            "tracked_pct": 100.0 * len(est) / max(n_frames, 1),
                            "init_s": (t_track - t_first) * 1e-9 if t_track is not None and t_first is not None
                            else math.inf,
@@ -273,7 +280,7 @@ def _flight_truth(fl: Any) -> Any:
 
 def _print(rows: list[dict[str, Any]]) -> None:
     cols = ["flight", "mode", "dist_m", "drift_pct", "final_pct", "scale_pct", "local_scale_pct", "resets", "init_s",
-            "tracked_pct", "fps"]
+            "tracked_pct", "fps", "fps_wall"]
     print(" | ".join(f"{c:>12}" for c in cols))
     for r in rows:
         cells = []
@@ -301,8 +308,11 @@ def _print(rows: list[dict[str, Any]]) -> None:
         for why in r.get("reasons", []):
             print(f"  {r['flight']} {r['mode']}: {why}")
     fps = np.array([r["fps"] for r in rows])
+    # rows saved before the wall clock was recorded (--load-rows) have none
+    wall = np.array([r.get("fps_wall", math.nan) for r in rows], float)
     load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
-    print(f"frames/s (estimator CPU time, one thread, 640x512): median {np.median(fps):.1f}, min {fps.min():.1f} "
+    print(f"frames/s (estimator on one core, 640x512): CPU time median {np.median(fps):.1f}, min {fps.min():.1f}; "
+          f"wall clock median {np.nanmedian(wall) if np.isfinite(wall).any() else math.nan:.1f} "
           f"(load average now {load}: CPU time, but a loaded machine still slows it)")
 
 

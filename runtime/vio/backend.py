@@ -3,10 +3,14 @@
 Factors per keyframe k (a fixed-lag factor graph in the sense of the FoundLoc paper's VIO, Sec. III-A):
 - ``CombinedImuFactor(X[k-1], V[k-1], X[k], V[k], B[k-1], B[k])``: preintegrated IMU with bias
   random walk (Forster et al. 2017);
-- the accelerometer-bias prior from offline calibration, on every keyframe: the bias is modelled as
-  staying within ``acc_bias_sigma`` of its calibration (the paper's remedy for failures at speed,
-  where an unconstrained bias absorbs scale). Its sigma is inflated by sqrt(keyframes per lag) so
-  that one window holds about one calibration's worth of information;
+- the accelerometer-bias prior from offline calibration (the paper's remedy for failures at speed, where
+  an unconstrained bias absorbs scale), once, on the window's first bias ``B[0]`` (``start``): the bias
+  random walk carries it on and the marginalisation keeps it. It used to be repeated on every keyframe
+  with its sigma inflated by sqrt(keyframes per lag), meant as one calibration's worth per window; but
+  the marginal prior keeps every window's share, so over a flight the bias was held to about a sixth
+  of the calibration's sigma (steady state of those priors against the bias walk: 0.0016 for 0.01 m/s^2)
+  and could not learn a 2-sigma calibration error from the turns (measured: a 1 km barometer-only
+  lawnmower kept 0.015 m/s^2 of its 0.021 error to the end; prior once: 0.003);
 - ``GenericProjectionFactorCal3_S2(X[k], L[j])`` with the camera extrinsics, Huber-robust, for every
   tracked ground point seen in at least two keyframes with enough parallax. Explicit landmarks
   rather than smart factors keep the fixed-lag marginalisation exact: a landmark leaves the window
@@ -24,10 +28,17 @@ Factors per keyframe k (a fixed-lag factor graph in the sense of the FoundLoc pa
   true ground and the speed was 8 % short along the straight legs (scale error 4.1 %, now 0.1 %);
 - barometer, when there is no rangefinder: ``z(X[k]) = baro - baro_0`` as a ``GPSFactor`` whose horizontal
   sigmas are effectively infinite; the ground chain (started at the baro's height over the take-off
-  ground) then carries the ground's height between keyframes.
+  ground) then carries the ground's height between keyframes. There nothing measures the camera's height
+  over ``G[k]``, so the landmark ties are scale-invariant (``relief_factor``): a metric tie pulls the scale
+  down with every landmark (measured with the bias-prior and flow-velocity fixes, 1 km lawnmowers at 80 and 50 m: scale
+  error 2.34 / 2.35 % before, 1.22 / 0.02 % after; the 80 m one's remaining error is its first straight leg,
+  where the ground walk lets a 2-sigma calibration error move the scale until the bias is learned).
 
 The window is a ``BatchFixedLagSmoother`` (Levenberg-Marquardt over the window, marginalisation of
-everything older than ``lag_s`` into a Gaussian prior), so the cost per keyframe stays bounded.
+everything older than ``lag_s`` into a Gaussian prior), so the cost per keyframe stays bounded. Its iterations
+stop once the window has converged (``Backend._optimise``: the smoother's own loop spent most of its time in
+damped searches at the minimum) and the pose covariance is read off the root of one elimination
+(``Backend._window_marginal``); measured at 640x512 12 Hz, one core: 16 -> 39 frames/s, same drift.
 
 Why batch and not iSAM2 (``Smoother.INCREMENTAL``), measured: with iSAM2's default Cholesky, 5 of 8
 benchmark runs threw ``IndeterminantLinearSystem`` (and reset) although the window's problem is well
@@ -59,6 +70,46 @@ from runtime.vio.conf import LandmarkWindow, Smoother, VioConf
 from runtime.vio.frontend import FrameTracks
 
 F64 = NDArray[np.float64]
+
+
+def relief_factor(x_key: int, g_key: int, l_key: int, agl0_m: float,
+                  noise: gtsam.noiseModel.Base) -> gtsam.CustomFactor:
+    """Landmark ``l_key`` lies on the ground at ``g_key`` (the footprint under the camera ``x_key``): the residual
+    ``agl0 (z_L - z_G) / (z_X - z_G)``, in metres near where it was made (``agl0``, the camera's height over the
+    ground then), under ``noise`` (the relief sigma, Huber).
+
+    The landmark's height over the ground is measured *relative to the camera's height over it*, so the factor is
+    invariant to the scale of the scene about the camera: it says "on the ground plane", not "this far below the
+    camera". Why, measured: the metric tie ``z_L - z_G ~ N(0, sigma)`` (a ``BetweenFactorPoint3`` per landmark)
+    has residuals that shrink with the scene, so every tied landmark pulls the scale down (the Neyman-Scott bias
+    of a metric prior on many nuisance heights). At 2.8 s into a barometer-only 50 m lawnmower its gradient
+    along the scale, +3.5, was held only by the initial ground prior (-2.4) and the velocity prior (-1.0): the
+    scale was 2.6 % short there, and 6.6 % by the end of the first straight leg as the ties accumulated. A
+    rangefinder holds the scale against that pull; a barometer (which pins only the camera's z) does not.
+
+    One factor per landmark: a factor over all of a keyframe's landmarks (fewer Python callbacks) joins them
+    into one clique and was 35 % slower per frame in elimination fill-in."""
+    agl0 = float(agl0_m)
+
+    def error(this: gtsam.CustomFactor, v: gtsam.Values, H: list[np.ndarray] | None) -> np.ndarray:
+        pose = v.atPose3(x_key)
+        zg = float(v.atPoint3(g_key)[2])
+        a = float(v.atPoint3(l_key)[2]) - zg
+        b = max(float(pose.translation()[2]) - zg, 1.0)
+        if H is not None:
+            hx = np.zeros((1, 6))
+            hx[0, 3:] = (-agl0 * a / (b * b)) * pose.rotation().matrix()[2, :]
+            H[0] = hx
+            H[1] = np.array([[0.0, 0.0, agl0 * (a / b - 1.0) / b]])
+            H[2] = np.array([[0.0, 0.0, agl0 / b]])
+        return np.array([agl0 * a / b])
+
+    return gtsam.CustomFactor(noise, [x_key, g_key, l_key], error)
+
+
+# Error decrease (cost units: half a chi-square unit each) below which a damped search is not worth running when the
+# undamped step failed (see ``Backend._converged``); the first keyframes' failed steps promise 100s.
+_MIN_SEARCH_GAIN = 1.0
 
 
 class BackendError(RuntimeError):
@@ -93,6 +144,9 @@ class Backend:
         self.body_P_cam = gtsam.Pose3(camera.T_body_cam_matrix)
         bc = conf.backend
         self._relief_noise = gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Huber.Create(bc.huber_k),
+            gtsam.noiseModel.Isotropic.Sigma(1, bc.ground_relief_sigma_m))
+        self._relief_noise3 = gtsam.noiseModel.Robust.Create(
             gtsam.noiseModel.mEstimator.Huber.Create(bc.huber_k),
             gtsam.noiseModel.Diagonal.Sigmas(np.array([1e4, 1e4, bc.ground_relief_sigma_m])))
         self._ground = False
@@ -175,10 +229,9 @@ class Backend:
             self.tracks[tid] = _Track([(0, np.asarray(uv, float))])
 
     def _update(self, g: gtsam.NonlinearFactorGraph, vals: gtsam.Values, stamps: dict[int, float],
-                retry_qr: bool = False) -> None:
+                retry_qr: bool = False) -> gtsam.FixedLagSmootherResult:
         try:
-            self.smoother.update(g, vals, stamps)  # type: ignore[arg-type]
-            return
+            return self.smoother.update(g, vals, stamps)  # type: ignore[arg-type]
         except RuntimeError as exc:  # IndeterminantLinearSystem, cheirality, ...
             if not retry_qr or not isinstance(self.smoother, gtsam.BatchFixedLagSmoother):
                 raise BackendError("smoother update failed: " + " ".join(str(exc).split())[:100]) from exc
@@ -194,12 +247,78 @@ class Backend:
         solver = params.getLinearSolverType()
         params.setLinearSolverType("MULTIFRONTAL_QR")
         try:
-            self.smoother.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {})
+            result = self.smoother.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {})
             self.qr_retries += 1
+            return result
         except RuntimeError as exc:
             raise BackendError("smoother update failed: " + " ".join(str(first).split())[:100]) from exc
         finally:
             params.setLinearSolverType(solver)
+
+    def _optimise(self, g: gtsam.NonlinearFactorGraph, vals: gtsam.Values, stamps: dict[int, float],
+                  retry_qr: bool, ts_prev: float) -> None:
+        """One keyframe's Levenberg-Marquardt over the window, stopped once it has converged, then the
+        marginalisation: what one smoother update does, without its futile damped searches.
+
+        The batch smoother's own loop (``BatchFixedLagSmoother::optimize``) learns that it has converged only from
+        one more iteration, and when that iteration's undamped step does not decrease the error it retries with
+        ten times the damping each time up to ``lambdaUpperBound``: 11 more eliminations of the window. Measured
+        at 640x512 (eight at 50 m, 167 keyframes): 42 keyframes ended in such a search and 41 of them gained
+        nothing (the one that did was the first keyframe); searches and confirming iterations were ~3/4 of the
+        backend's time. So the iterations run one smoother update at a time, ``_converged`` decides from one
+        undamped step whether another is worth it, and a last update marginalises the converged window.
+
+        Until that last update the new variables' timestamps are held at ``ts_prev`` (the previous keyframe's), so
+        that nothing leaves the window before it has converged, as in one smoother update: the marginal prior
+        keeps the linearisation point its variables have then (first-estimate Jacobians), which should be the
+        converged one, not the first iteration's."""
+        assert isinstance(self.smoother, gtsam.BatchFixedLagSmoother)
+        params = self.smoother.params()
+        n_max, lambda_max = params.getMaxIterations(), params.getlambdaUpperBound()
+        empty = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        try:
+            params.setMaxIterations(1)
+            self._update(g, vals, {key: min(t, ts_prev) for key, t in stamps.items()}, retry_qr)
+            if n_max > 1 and not self._converged():
+                params.setMaxIterations(n_max - 1)
+                self._update(*empty, {}, retry_qr)
+            # the window is at its minimum: one undamped step at most (no damped search), then the marginalisation
+            params.setMaxIterations(1)
+            params.setlambdaUpperBound(params.getlambdaInitial())
+            self._update(*empty, stamps, retry_qr)
+        finally:
+            params.setMaxIterations(n_max)
+            params.setlambdaUpperBound(lambda_max)
+
+    def _converged(self) -> bool:
+        """Whether more iterations of the window would not gain anything worth an elimination each.
+
+        Converged by the smoother's own tolerance (``relativeErrorTol`` of the window's error, or
+        ``absoluteErrorTol``) when the undamped Gauss-Newton step promises less (the linear model's decrement) or
+        changes the error by less either way (GTSAM's own Levenberg-Marquardt stops on that in ``tryLambda``).
+        Also when that step *increases* the error while the model promises less than ``_MIN_SEARCH_GAIN``: the
+        damped search would then chase a decrease the statistics cannot tell from zero (the window's error is a
+        sum over ~1000 residuals), and it did not find one (measured above; the model's first-estimate
+        linearisation of the marginal prior's variables is not the error's own gradient there). The next
+        keyframe optimises the window again anyway."""
+        smoother = self.smoother
+        assert isinstance(smoother, gtsam.BatchFixedLagSmoother)
+        params = smoother.params()
+        factors = smoother.getFactors()
+        theta = smoother.getLinearizationPoint()
+        # the window's error now (the smoother reports the one before its marginalisation)
+        error = factors.error(smoother.calculateEstimate())
+        tol = max(params.getRelativeErrorTol() * error, params.getAbsoluteErrorTol())
+        lin = factors.linearize(theta)
+        try:
+            step = lin.optimize()
+        except RuntimeError:  # undamped and indefinite: leave it to the damped iterations
+            return False
+        promised = lin.error(smoother.getDelta()) - lin.error(step)
+        if promised <= tol:
+            return True
+        change = error - factors.error(theta.retract(step))
+        return abs(change) <= tol or (change < 0 and promised < _MIN_SEARCH_GAIN)
 
     def _state(self, t_ns: int, k: int, n_visual: int = 0) -> KfState:
         R = self.pose.rotation().matrix()
@@ -212,7 +331,7 @@ class Backend:
     # --- one keyframe -------------------------------------------------------------------------------
     def add_keyframe(self, t_ns: int, pim: gtsam.PreintegratedCombinedMeasurements, tracks: FrameTracks | None,
                      range_m: float | None = None, baro_z: float | None = None) -> KfState:
-        c, bc = self.conf, self.conf.backend
+        bc = self.conf.backend
         k_prev, k = self.k, self.k + 1
         ts = (t_ns - self.t0_ns) * 1e-9
         g = gtsam.NonlinearFactorGraph()
@@ -226,12 +345,7 @@ class Backend:
         for key in (X(k), V(k), B(k)):
             stamps[key] = ts
         g.add(gtsam.CombinedImuFactor(X(k_prev), V(k_prev), X(k), V(k), B(k_prev), B(k), pim))
-        n_per_lag = max(bc.lag_s / max(c.frontend.kf_max_dt_s / 2, 0.05), 1.0)
-        ba0, ba_sigma = c.imu.acc_bias_prior()
-        g.add(gtsam.PriorFactorConstantBias(B(k), gtsam.imuBias.ConstantBias(
-            np.asarray(ba0, float), self._gyro_bias0), gtsam.noiseModel.Diagonal.Sigmas(np.array(
-                [ba_sigma * math.sqrt(n_per_lag)] * 3
-                + [c.imu.gyro_bias_sigma * math.sqrt(n_per_lag)] * 3))))
+        # no bias prior here: the calibration prior sits on B(0) only (``start``, see the module docstring)
         p = pose_pred.translation()
         has_range = range_m is not None and math.isfinite(range_m)
         if self._ground:
@@ -247,8 +361,11 @@ class Backend:
                                   gtsam.noiseModel.Diagonal.Sigmas(np.array([1e4, 1e4, bc.baro_sigma_m]))))
         self.kf_t[k] = t_ns
         self.kf_pose[k] = pose_pred
-        n_visual = self._add_visual(k, ts, tracks, g, vals, stamps) if tracks is not None else 0
-        self._update(g, vals, stamps, retry_qr=n_visual > 0)
+        n_visual = self._add_visual(k, ts, tracks, g, vals, stamps, has_range) if tracks is not None else 0
+        if isinstance(self.smoother, gtsam.BatchFixedLagSmoother):
+            self._optimise(g, vals, stamps, n_visual > 0, (self.kf_t[k_prev] - self.t0_ns) * 1e-9)
+        else:
+            self._update(g, vals, stamps, retry_qr=n_visual > 0)
         if isinstance(self.smoother, gtsam.IncrementalFixedLagSmoother):
             for _ in range(max(bc.max_iterations // 4, 1)):  # extra iSAM2 relinearisation passes
                 self._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {})
@@ -311,11 +428,12 @@ class Backend:
                                             gtsam.noiseModel.Diagonal.Sigmas(np.array([1e4, 1e4, sz]))))
 
     def _add_visual(self, k: int, ts: float, tracks: FrameTracks, g: gtsam.NonlinearFactorGraph,
-                    vals: gtsam.Values, stamps: dict[int, float]) -> int:
+                    vals: gtsam.Values, stamps: dict[int, float], ranged: bool = False) -> int:
         bc = self.conf.backend
         lin = self.smoother.getLinearizationPoint()
         n = 0
         seen = set()
+        tied: list[int] = []  # landmarks made at this keyframe, tied to the ground under it
         for tid, uv in zip(tracks.ids.tolist(), tracks.uv, strict=True):
             seen.add(tid)
             tr = self.tracks.setdefault(tid, _Track())
@@ -352,9 +470,17 @@ class Backend:
             for kk, u in obs:
                 g.add(gtsam.GenericProjectionFactorCal3_S2(u, self.pix_noise, X(kk), L(j), self.cal, self.body_P_cam))
                 n += 1
-            if self._ground:
-                # a new landmark lies on the ground under this keyframe (near-flat ground, Huber for what is not)
-                g.add(gtsam.BetweenFactorPoint3(G(k), L(j), np.zeros(3), self._relief_noise))
+            tied.append(j)
+        if self._ground and tied and vals.exists(G(k)):
+            # the new landmarks lie on the ground under this keyframe (near-flat ground, Huber for what is not).
+            # With a range at this keyframe the camera's height over G[k] is measured, which holds the metric tie's
+            # pull on the scale (``relief_factor``; measured: range-mode scale within 0.3 %), and the tie stays a
+            # C++ factor (a Python ``CustomFactor`` costs 25 us a linearisation against 1.3 us); without one
+            # (barometer, or none) the tie must not pull the scale: ``relief_factor``.
+            agl0 = float(vals.atPose3(X(k)).translation()[2] - vals.atPoint3(G(k))[2])
+            for j in tied:
+                g.add(gtsam.BetweenFactorPoint3(G(k), L(j), np.zeros(3), self._relief_noise3) if ranged
+                      else relief_factor(X(k), G(k), L(j), max(agl0, 1.0), self._relief_noise))
         for tid in [t for t in self.tracks if t not in seen]:
             del self.tracks[tid]  # the frontend lost it; its landmark stays until marginalised
         return n
@@ -415,7 +541,7 @@ class Backend:
                 if isinstance(self.smoother, gtsam.IncrementalFixedLagSmoother):
                     cov = self.smoother.marginalCovariance(X(k))
                 else:
-                    cov = gtsam.Marginals(self.smoother.getFactors(), est).marginalCovariance(X(k))
+                    cov = self._window_marginal(est, X(k))
                 if np.isfinite(cov).all():
                     self._cov_t_ns = self.kf_t[k]
                     return np.asarray(cov)
@@ -424,6 +550,26 @@ class Backend:
         # fallback: previous keyframe's covariance grown by the IMU's
         Q = np.asarray(pim.preintMeasCov())[:6, :6]
         return np.asarray(self.cov + Q)
+
+    def _window_marginal(self, est: gtsam.Values, key: int) -> F64:
+        """Marginal covariance of ``key`` over the window at ``est``: what ``gtsam.Marginals`` computes (the
+        window linearised, eliminated multifrontally with Cholesky, the marginal of ``key`` from the Bayes tree),
+        with ``key`` ordered last and its marginal read off the root. Why: the marginal of one variable from a
+        Bayes tree eliminates every other variable of its clique and of the path to the root, and here the root
+        clique holds the dense marginal prior of the window (~550 dimensions at 640x512); measured, ``Marginals``
+        took 120-130 ms per call, of which the elimination ~20 ms. Ordered last, ``key`` is the root's last
+        frontal variable and its marginal is a 6x6 inverse (the same matrix to 1e-8, relative)."""
+        gfg = self.smoother.getFactors().linearize(est)
+        order = gtsam.Ordering.ColamdConstrainedLastGaussianFactorGraph(gfg, [key])
+        tree = gfg.eliminateMultifrontal(order)
+        root = tree.roots()[0].conditional()
+        keys = root.keys()  # the root has no parents: all its keys are frontal
+        if keys[len(keys) - 1] != key or root.get_model() is not None:
+            return np.asarray(tree.marginalCovariance(key))
+        # ``key`` is the root's last frontal variable: the last rows of its upper-triangular R involve ``key``
+        # alone, so they are its marginal (information R_kk^T R_kk; Cholesky conditionals are unit-whitened)
+        R = np.asarray(root.R())[-6:, -6:]
+        return np.asarray(np.linalg.inv(R.T @ R))
 
     def _forget(self, ts: float) -> None:
         horizon = ts - self.conf.backend.lag_s

@@ -113,7 +113,9 @@ class BackendConf:
     # landmarks, which is what makes it a scale measurement (see runtime/vio/backend.py); off, the range (or
     # baro) only pins the camera's z and the scale comes from the IMU alone (measured: 4 % off along straight legs)
     ground_factors: bool = True
-    ground_relief_sigma_m: float = 2.0  # a new landmark's height about the ground under its keyframe (Huber)
+    # a new landmark's height about the ground under its keyframe (Huber); without a range at the keyframe, in
+    # proportion to the camera's height over that ground (scale-invariant: ``backend.relief_factor``)
+    ground_relief_sigma_m: float = 2.0
     ground_slope: float = 0.05  # terrain-height change per metre travelled between keyframes (1 sigma)
     ground_step_sigma_m: float = 0.05  # floor of that change per keyframe
     range_bearing_sigma_rad: float = 0.02  # rangefinder beam direction about body -z

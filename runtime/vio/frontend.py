@@ -68,7 +68,9 @@ class Frontend:
         self._ids = np.zeros(0, np.int64)
         self._px = np.zeros((0, 2), np.float32)  # distorted pixels in the previous frame
         self._flow = np.zeros(2)  # last median de-rotated flow (undistorted px)
-        self._kf_uv: dict[int, F64] = {}  # undistorted pixels at the last keyframe
+        # tracks at the last keyframe: ids (ascending) and their undistorted pixels there
+        self._kf_ids = np.zeros(0, np.int64)
+        self._kf_uv = np.zeros((0, 2))
         self._R_cur_kf = np.eye(3)  # camera rotation from the last keyframe to now
         self._kf_t_ns: int | None = None
 
@@ -92,6 +94,14 @@ class Frontend:
     def _rotate(self, uv: F64, R_cur_prev: F64) -> F64:
         h = np.hstack([uv, np.ones((len(uv), 1))]) @ (self.K @ R_cur_prev @ self.K_inv).T
         return np.asarray(h[:, :2] / h[:, 2:3])
+
+    def _at_keyframe(self) -> tuple[NDArray[np.bool_], F64]:
+        """Which current tracks the last keyframe saw, and their pixels there (one lookup, in order)."""
+        if len(self._kf_ids) == 0:
+            return np.zeros(len(self._ids), bool), np.zeros((0, 2))
+        j = np.minimum(np.searchsorted(self._kf_ids, self._ids), len(self._kf_ids) - 1)
+        seen = self._kf_ids[j] == self._ids
+        return seen, self._kf_uv[j[seen]]
 
     def _detect(self, img: NDArray[np.uint8], n_want: int) -> NDArray[np.float32]:
         c = self.conf
@@ -188,22 +198,20 @@ class Frontend:
         textureless = n_inliers < c.min_tracked and len(self._ids) < c.min_tracked
         # keyframe decision
         parallax, ratio = 0.0, 0.0
-        if self._kf_t_ns is not None and self._kf_uv:
-            common = [i for i, tid in enumerate(self._ids) if int(tid) in self._kf_uv]
-            ratio = len(common) / max(len(self._kf_uv), 1)
-            if common:
-                kf = np.array([self._kf_uv[int(self._ids[i])] for i in common])
+        if self._kf_t_ns is not None and len(self._kf_ids):
+            common, kf = self._at_keyframe()
+            ratio = int(common.sum()) / max(len(self._kf_ids), 1)
+            if common.any():
                 disp = uv[common] - self._rotate(kf, self._R_cur_kf)
                 parallax = float(np.median(np.linalg.norm(disp, axis=1)))
         dt = (t_ns - self._kf_t_ns) * 1e-9 if self._kf_t_ns is not None else np.inf
         is_kf = self._kf_t_ns is None or (dt >= c.kf_min_dt_s and (
             parallax >= c.kf_parallax_px or ratio < c.kf_min_track_ratio or dt >= c.kf_max_dt_s))
-        if is_kf and self._kf_uv and len(self._ids) >= 8:
+        if is_kf and len(self._kf_ids) and len(self._ids) >= 8:
             # Slow KLT drift (sliding along an edge) passes the frame-to-frame test; the larger baseline
             # since the last keyframe exposes it.
-            common_mask = np.array([int(t) in self._kf_uv for t in self._ids])
+            common_mask, kf = self._at_keyframe()
             if common_mask.sum() >= 8:
-                kf = np.array([self._kf_uv[int(t)] for t in self._ids[common_mask]])
                 inl = self._ransac(kf, uv[common_mask])
                 bad = np.flatnonzero(common_mask)[~inl]
                 if len(bad):
@@ -211,7 +219,8 @@ class Frontend:
                     keep[bad] = False
                     self._ids, self._px, uv = self._ids[keep], self._px[keep], uv[keep]
         if is_kf:
-            self._kf_uv = {int(t): uv[i] for i, t in enumerate(self._ids)}
+            order = np.argsort(self._ids, kind="stable")
+            self._kf_ids, self._kf_uv = self._ids[order], uv[order]
             self._kf_t_ns = t_ns
             self._R_cur_kf = np.eye(3)
         return FrameTracks(t_ns, self._ids.copy(), uv, n_tracked, n_inliers, bool(is_kf), parallax,

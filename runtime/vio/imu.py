@@ -84,46 +84,60 @@ class ImuBuffer:
         """Integrate ``[t0, t1]`` into ``pim`` (sample-and-hold); returns the number of samples used."""
         if t1_ns <= t0_ns or not self.t:
             return 0
-        ts, gs, acs = self.window(t0_ns, t1_ns)
-        if len(ts) == 0:
-            return 0
-        n = 0
-        bg = pim.biasHat().gyroscope()
-        for a, b, g, acc in self._segments(ts, gs, acs, t0_ns, t1_ns):
-            dt = (b - a) * 1e-9
-            # GTSAM rotates the acceleration by the attitude at the start of the step, a first-order
-            # error at 200 Hz on a turning multirotor (~1 cm/s after 5 s); rotating it by half the
-            # step's rotation uses the mid-step attitude instead (second order).
-            acc_mid = gtsam.Rot3.Expmap((g - bg) * (dt / 2)).matrix() @ acc
-            pim.integrateMeasurement(acc_mid, g, dt)
-            n += 1
-        return n
+        dt, g, acc = self._pieces(t0_ns, t1_ns)
+        # GTSAM rotates the acceleration by the attitude at the start of the step, a first-order
+        # error at 200 Hz on a turning multirotor (~1 cm/s after 5 s); rotating it by half the
+        # step's rotation uses the mid-step attitude instead (second order).
+        acc_mid = np.einsum("nij,nj->ni", _expmap((g - pim.biasHat().gyroscope()) * (dt / 2)[:, None]), acc)
+        for k in range(len(dt)):
+            pim.integrateMeasurement(acc_mid[k], g[k], float(dt[k]))
+        return len(dt)
 
-    def _segments(self, ts: NDArray[np.int64], gs: F64, acs: F64, t0_ns: int, t1_ns: int):  # type: ignore[no-untyped-def]
-        """Pieces ``[a, b]`` of ``[t0, t1]`` between samples with the linearly interpolated sample at
-        their midpoint (second-order accurate; plain sample-and-hold is first order). Past the last
-        sample the last value is held."""
-        i_last = len(self.t) - 1
+    def _pieces(self, t0_ns: int, t1_ns: int) -> tuple[F64, F64, F64]:
+        """Pieces of ``[t0, t1]`` between samples (durations in s) with the linearly interpolated sample at their
+        midpoint (second-order accurate; plain sample-and-hold is first order). Past the last sample the last
+        value is held."""
+        n_all = len(self.t)
         i0 = max(bisect.bisect_right(self.t, t0_ns) - 1, 0)
-        for k in range(len(ts)):
-            a = max(int(ts[k]), t0_ns)
-            nxt = int(ts[k + 1]) if k + 1 < len(ts) else (self.t[i0 + k + 1] if i0 + k + 1 <= i_last else None)
-            b = min(nxt if nxt is not None else t1_ns, t1_ns)
-            if b <= a:
-                continue
-            if nxt is not None and nxt > ts[k]:
-                w = ((a + b) / 2 - ts[k]) / (nxt - ts[k])
-                j = i0 + k + 1
-                g = (1 - w) * gs[k] + w * self.gyro[j]
-                acc = (1 - w) * acs[k] + w * self.acc[j]
-            else:
-                g, acc = gs[k], acs[k]
-            yield a, b, g, acc
+        i1 = bisect.bisect_right(self.t, t1_ns)
+        if i1 <= i0:
+            return np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))
+        j1 = min(i1 + 1, n_all)  # the samples and the one after them (the interpolation's right end)
+        t = np.array(self.t[i0:j1], np.int64)
+        gyro, acc = np.array(self.gyro[i0:j1]), np.array(self.acc[i0:j1])
+        n = i1 - i0
+        has_next = np.arange(i0 + 1, i1 + 1) < n_all
+        t_next = np.where(has_next, t[np.minimum(np.arange(1, n + 1), len(t) - 1)], t1_ns)
+        a = np.maximum(t[:n], t0_ns)
+        b = np.minimum(t_next, t1_ns)
+        keep = b > a
+        interp = has_next & (t_next > t[:n])
+        w = np.where(interp, ((a + b) / 2 - t[:n]) / np.where(interp, t_next - t[:n], 1), 0.0)[:, None]
+        k1 = np.minimum(np.arange(1, n + 1), len(t) - 1)
+        g = (1 - w) * gyro[:n] + w * gyro[k1]
+        ac = (1 - w) * acc[:n] + w * acc[k1]
+        return (b - a)[keep] * 1e-9, g[keep], ac[keep]
 
     def rotation(self, t0_ns: int, t1_ns: int, gyro_bias: F64) -> F64:
         """Body rotation ``R_b0_b1`` from the gyro alone (for the frontend's prediction)."""
         R = np.eye(3)
-        ts, gs, acs = self.window(t0_ns, t1_ns)
-        for a, b, g, _ in self._segments(ts, gs, acs, t0_ns, t1_ns):
-            R = R @ gtsam.Rot3.Expmap((g - gyro_bias) * (b - a) * 1e-9).matrix()
+        if t1_ns <= t0_ns or not self.t:
+            return R
+        dt, g, _ = self._pieces(t0_ns, t1_ns)
+        for dR in _expmap((g - gyro_bias) * dt[:, None]):
+            R = R @ dR
         return R
+
+
+def _expmap(w: F64) -> NDArray[np.float64]:
+    """SO(3) exponential of each row of ``w`` (Rodrigues; the series near zero, as ``gtsam.Rot3.Expmap``)."""
+    th2 = np.einsum("ni,ni->n", w, w)
+    th = np.sqrt(th2)
+    small = th2 < 1e-10
+    safe = np.where(small, 1.0, th)
+    s = np.where(small, 1.0 - th2 / 6.0, np.sin(safe) / safe)
+    c = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(safe)) / np.where(small, 1.0, th2))
+    W = np.zeros((len(w), 3, 3))
+    W[:, 0, 1], W[:, 0, 2], W[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+    W[:, 1, 0], W[:, 2, 0], W[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
+    return np.eye(3) + s[:, None, None] * W + c[:, None, None] * (W @ W)
