@@ -132,12 +132,8 @@ def _evaluate(cam: PinholeRadTan, conf: Any, events: Iterator[tuple[str, int, An
     t_first: int | None = None
     t_track: int | None = None
     for kind, t, payload in events:
-        if kind == "imu":
-            vio.feed_imu(t, *payload)
-        elif kind == "range":
-            vio.feed_range(t, payload)
-        elif kind == "baro":
-            vio.feed_baro(t, payload)
+        if kind != "frame":
+            vio.feed(kind, t, payload)
         else:
             c0, w0 = time.process_time(), time.perf_counter()
             e = vio.feed_frame(t, payload)

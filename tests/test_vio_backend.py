@@ -20,12 +20,7 @@ def tracking(pix4d_ortho):
     _, _, events = flight_events(tex, gsd, duration_s=5.0, seed=3)
     vio = VioEstimator(camera(), make_conf("default"))
     for kind, t, payload in events:
-        if kind == "imu":
-            vio.feed_imu(t, *payload)
-        elif kind == "range":
-            vio.feed_range(t, payload)
-        else:
-            vio.feed_frame(t, payload)
+        vio.feed(kind, t, payload)
     assert vio.backend.started and vio.stats.resets == 0 and vio.backend.k >= 6
     return vio
 

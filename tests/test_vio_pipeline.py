@@ -27,14 +27,8 @@ def _fly(texture, events, conf, traj, tamper=None):
             kind, t, payload = tamper(kind, t, payload)
             if kind is None:
                 continue
-        if kind == "imu":
-            vio.feed_imu(t, *payload)
-        elif kind == "range":
-            vio.feed_range(t, payload)
-        elif kind == "baro":
-            vio.feed_baro(t, payload)
-        else:
-            e = vio.feed_frame(t, payload)
+        e = vio.feed(kind, t, payload)
+        if e is not None:
             assert np.isfinite(e.T_odom_body).all() and np.isfinite(e.v_odom).all() and np.isfinite(e.cov_pose).all()
             statuses.append(e.status)
             if e.status in (VioStatus.TRACKING, VioStatus.DEGRADED):
@@ -129,16 +123,11 @@ def test_keyframes_carry_images_for_vpr(texture):
     vio = VioEstimator(camera(), make_conf("default"))
     kfs = []
     for kind, t, payload in events:
-        if kind == "imu":
-            vio.feed_imu(t, *payload)
-        elif kind == "range":
-            vio.feed_range(t, payload)
-        else:
-            e = vio.feed_frame(t, payload)
-            if e.is_keyframe:
-                kf = vio.last_keyframe
-                assert kf is not None and kf.t_ns == t and kf.image.shape[:2] == (512, 640)
-                kfs.append(kf)
+        e = vio.feed(kind, t, payload)
+        if e is not None and e.is_keyframe:
+            kf = vio.last_keyframe
+            assert kf is not None and kf.t_ns == t and kf.image.shape[:2] == (512, 640)
+            kfs.append(kf)
     assert len(kfs) >= 5
     assert kfs[-1].agl_m is not None and abs(kfs[-1].agl_m - 50.0) < 5.0
 

@@ -120,6 +120,20 @@ class VioEstimator:
         last = self._last
         return VioEstimate(int(t_ns), last.T_odom_body, last.v_odom, last.cov_pose, VioStatus.DEGRADED, False)
 
+    def feed(self, kind: str, t_ns: int, payload: Any) -> VioEstimate | None:
+        """One event of a time-ordered stream (:func:`flight_events`): ``kind`` ``"imu"`` (payload
+        ``(gyro, acc)``), ``"range"``, ``"baro"`` (a float) or ``"frame"`` (an image, the only kind that
+        returns an estimate)."""
+        if kind == "imu":
+            self.feed_imu(t_ns, payload[0], payload[1])
+        elif kind == "range":
+            self.feed_range(t_ns, float(payload))
+        elif kind == "baro":
+            self.feed_baro(t_ns, float(payload))
+        elif kind == "frame":
+            return self.feed_frame(t_ns, payload)
+        return None
+
     # --- main entry ----------------------------------------------------------------------------------
     def feed_frame(self, t_ns: int, image: NDArray[np.uint8]) -> VioEstimate:
         t_ns = int(t_ns)
@@ -362,21 +376,13 @@ class FlightLike(Protocol):
 
 
 def run(camera: PinholeRadTan, conf: VioConf, events: Iterator[tuple[str, int, Any]]) -> Iterator[VioEstimate]:
-    """Drive the estimator from a time-ordered stream of ``(kind, t_ns, payload)`` events.
-
-    ``kind`` is ``"imu"`` (payload ``(gyro, acc)``), ``"range"``, ``"baro"`` (a float) or ``"frame"``
-    (an image array); one estimate is yielded per frame.
-    """
+    """Drive the estimator from a time-ordered stream of ``(kind, t_ns, payload)`` events
+    (:meth:`VioEstimator.feed`); one estimate is yielded per frame."""
     vio = VioEstimator(camera, conf)
     for kind, t_ns, payload in events:
-        if kind == "imu":
-            vio.feed_imu(t_ns, payload[0], payload[1])
-        elif kind == "range":
-            vio.feed_range(t_ns, float(payload))
-        elif kind == "baro":
-            vio.feed_baro(t_ns, float(payload))
-        elif kind == "frame":
-            yield vio.feed_frame(t_ns, payload)
+        e = vio.feed(kind, t_ns, payload)
+        if e is not None:
+            yield e
 
 
 def conf_for_flight(conf: VioConf, flight: Any) -> VioConf:
