@@ -56,13 +56,20 @@ def skew(v: ArrayLike) -> F64:
 
 
 def so3_exp(phi: ArrayLike) -> F64:
-    """Rodrigues' formula: rotation matrix of the rotation vector ``phi`` (rad)."""
+    """Rodrigues' formula: rotation matrix of the rotation vector ``phi`` (rad); for an (N, 3) array of
+    rotation vectors, the (N, 3, 3) rotations of its rows (the IMU integrates hundreds per keyframe)."""
     phi = np.asarray(phi, dtype=float)
-    theta = float(np.linalg.norm(phi))
-    K = skew(phi)
-    if theta < 1e-9:
-        return np.eye(3) + K + 0.5 * K @ K
-    return np.eye(3) + math.sin(theta) / theta * K + (1 - math.cos(theta)) / theta**2 * K @ K
+    w = phi.reshape(-1, 3)
+    th2 = np.einsum("ni,ni->n", w, w)
+    small = th2 < 1e-10  # the series: sin(t)/t and (1 - cos(t))/t^2 lose their digits to cancellation there
+    th = np.sqrt(np.where(small, 1.0, th2))
+    s = np.where(small, 1.0 - th2 / 6.0, np.sin(th) / th)
+    c = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(th)) / (th * th))
+    K = np.zeros((len(w), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
+    R = np.eye(3) + s[:, None, None] * K + c[:, None, None] * (K @ K)
+    return R if phi.ndim == 2 else R[0]
 
 
 def so3_log(R: ArrayLike) -> F64:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import gtsam
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -34,6 +35,18 @@ def test_rpy_and_quaternion_round_trip(roll: float, pitch: float, yaw: float) ->
 def test_so3_exp_log_inverse(phi: list[float]) -> None:
     R = frames.so3_exp(phi)
     assert np.allclose(frames.so3_exp(frames.so3_log(R)), R, atol=1e-9)
+
+
+def test_so3_exp_of_rows_is_each_rows_rotation() -> None:
+    phi = np.array([[0.0, 0.0, 0.0], [1e-7, -2e-7, 3e-8], [0.3, -1.2, 2.0], [0.0, 0.0, np.pi]])
+    Rs = frames.so3_exp(phi)
+    assert Rs.shape == (4, 3, 3)
+    for p, R in zip(phi, Rs, strict=True):
+        assert np.allclose(R, gtsam.Rot3.Expmap(p).matrix(), atol=1e-12)  # an independent implementation
+        assert np.allclose(R @ R.T, np.eye(3), atol=1e-12)
+        if np.linalg.norm(p) < 3:
+            assert np.allclose(frames.so3_log(R), p, atol=1e-9)
+    assert np.allclose(Rs[3], np.diag([-1.0, -1.0, 1.0]), atol=1e-12)  # pi about z
 
 
 def test_heading_yaw_conventions() -> None:

@@ -15,7 +15,7 @@ import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
-from runtime.frames import GRAVITY_MPS2
+from runtime.frames import GRAVITY_MPS2, so3_exp
 from runtime.vio.conf import ImuConf
 
 F64 = NDArray[np.float64]
@@ -88,7 +88,7 @@ class ImuBuffer:
         # GTSAM rotates the acceleration by the attitude at the start of the step, a first-order
         # error at 200 Hz on a turning multirotor (~1 cm/s after 5 s); rotating it by half the
         # step's rotation uses the mid-step attitude instead (second order).
-        acc_mid = np.einsum("nij,nj->ni", _expmap((g - pim.biasHat().gyroscope()) * (dt / 2)[:, None]), acc)
+        acc_mid = np.einsum("nij,nj->ni", so3_exp((g - pim.biasHat().gyroscope()) * (dt / 2)[:, None]), acc)
         for k in range(len(dt)):
             pim.integrateMeasurement(acc_mid[k], g[k], float(dt[k]))
         return len(dt)
@@ -124,20 +124,6 @@ class ImuBuffer:
         if t1_ns <= t0_ns or not self.t:
             return R
         dt, g, _ = self._pieces(t0_ns, t1_ns)
-        for dR in _expmap((g - gyro_bias) * dt[:, None]):
+        for dR in so3_exp((g - gyro_bias) * dt[:, None]):
             R = R @ dR
         return R
-
-
-def _expmap(w: F64) -> NDArray[np.float64]:
-    """SO(3) exponential of each row of ``w`` (Rodrigues; the series near zero, as ``gtsam.Rot3.Expmap``)."""
-    th2 = np.einsum("ni,ni->n", w, w)
-    th = np.sqrt(th2)
-    small = th2 < 1e-10
-    safe = np.where(small, 1.0, th)
-    s = np.where(small, 1.0 - th2 / 6.0, np.sin(safe) / safe)
-    c = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(safe)) / np.where(small, 1.0, th2))
-    W = np.zeros((len(w), 3, 3))
-    W[:, 0, 1], W[:, 0, 2], W[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
-    W[:, 1, 0], W[:, 2, 0], W[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
-    return np.eye(3) + s[:, None, None] * W + c[:, None, None] * (W @ W)
