@@ -37,6 +37,8 @@ wall clock (the real-time budget, faithful only on an idle machine).
         --save-rows /tmp/vio-rows.jsonl
     python bench/vio.py --no-synthetic --load-rows /tmp/vio-rows.jsonl   # the table again, from saved rows
     python bench/vio.py --imu-consistency FLIGHT ...   # IMU error vs its sensor.yaml model (needs truth)
+    python bench/vio.py --scale-sigma FLIGHT --modes baro range   # the estimator's own scale sigma (needs truth)
+    python bench/vio.py --scale-sigma FLIGHT --modes baro --duration 15 --conf '{"backend": {"lag_s": 100}}'  # batch
     python bench/vio.py --no-synthetic --flights FLIGHT --preset no_ground   # A/B: altitude on the camera's z only
 
 A cache made before a change of the simulator's configuration fields is refused ("holds a different flight"):
@@ -46,6 +48,7 @@ delete ``--sim-dir`` and let it simulate again.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import sys
@@ -262,6 +265,51 @@ def imu_consistency(path: Path, intervals: tuple[float, ...] = (0.1, 0.3, 1.0)) 
     return out
 
 
+def scale_observability(path: Path, mode: str, every_s: float = 5.0, preset: str = "default",
+                        overrides: dict[str, Any] | None = None,
+                        duration_s: float | None = None) -> list[dict[str, Any]]:
+    """How well the estimator believes it knows its scale along the flight: every ``every_s`` at a keyframe, the
+    window's marginal sigma of the newest velocity along itself (``gtsam.Marginals`` over the smoother's
+    factors, in % of the speed), beside the speed's true error. Compare with a window long enough to hold the
+    whole flight (``--conf`` of ``lag_s``, a full batch) to tell information from what the fixed-lag
+    marginalisation invents: in a straight barometer-only cruise the full batch keeps the prior's sigma (8 %
+    at 80 m), the default 3 s window falls to 2 % (see ``runtime/vio/backend.py``)."""
+    import gtsam
+    from gtsam.symbol_shorthand import V
+
+    from runtime.flight import Flight
+
+    fl = Flight.open(path)
+    gt = fl.groundtruth
+    if gt is None:
+        raise SystemExit(f"{path}: no state_groundtruth_estimate0, cannot score")
+    with_range, with_baro = MODES[mode]
+    conf = conf_for_flight(make_conf(preset, {**(overrides or {}), "use_range": with_range, "use_baro": with_baro}), fl)
+    vio = VioEstimator(fl.camera, conf)
+    out: list[dict[str, Any]] = []
+    t_next: int | None = None
+    stop = None if duration_s is None else int(duration_s * fl.camera.rate_hz)
+    for kind, t, payload in flight_events(fl, use_range=with_range, use_baro=with_baro, stop=stop):
+        e = vio.feed(kind, t, payload)
+        if e is None or not e.is_keyframe or e.status is not VioStatus.TRACKING:
+            continue
+        t_next = t if t_next is None else t_next
+        if t < t_next:
+            continue
+        t_next = t + int(every_s * 1e9)
+        be = vio.backend
+        est = be.smoother.calculateEstimate()
+        v = est.atVector(V(be.k))
+        d = v / np.linalg.norm(v)
+        cov = gtsam.Marginals(be.smoother.getFactors(), est).marginalCovariance(V(be.k))
+        i = int(np.clip(np.searchsorted(gt.t_ns, t), 0, len(gt.t_ns) - 1))
+        speed = float(np.linalg.norm(gt.v_enu[i]))
+        out.append({"flight": path.name, "mode": mode, "t_s": (t - gt.t_ns[0]) * 1e-9,
+                    "speed_err_pct": 100.0 * (float(np.linalg.norm(v)) / speed - 1.0),
+                    "sigma_pct": 100.0 * math.sqrt(float(d @ cov @ d)) / float(np.linalg.norm(v))})
+    return out
+
+
 def _flight_truth(fl: Any) -> Any:
     gt = fl.groundtruth
     if gt is None:
@@ -320,6 +368,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=None, help="synthetic flight length (s); 100 s ~ 1 km")
     ap.add_argument("--seeds", type=int, default=None)
     ap.add_argument("--preset", default="default")
+    ap.add_argument("--conf", type=json.loads, default={},
+                    help='VIO settings over the preset, as JSON: \'{"backend": {"lag_s": 100}}\'')
     ap.add_argument("--modes", nargs="+", choices=list(MODES), default=["range", "baro"],
                     help="altitude sensors used (see above)")
     ap.add_argument("--sim-matrix", action="store_true",
@@ -333,7 +383,19 @@ def main(argv: list[str] | None = None) -> int:
                     help="JSON-lines files of earlier runs (--save-rows) to print in the same table")
     ap.add_argument("--imu-consistency", nargs="+", type=Path, default=[],
                     help="measure how far each flight's IMU error exceeds its sensor.yaml model (needs truth)")
+    ap.add_argument("--scale-sigma", nargs="+", type=Path, default=[],
+                    help="the estimator's own scale sigma along each flight beside its true speed error (--modes)")
     args = ap.parse_args(argv)
+    if args.scale_sigma:
+        print("speed error and the window's marginal sigma of the speed, at keyframes (see scale_observability)")
+        print(f"{'flight':>40} | {'mode':>5} | {'t_s':>6} | {'speed_err_%':>11} | {'sigma_%':>7}")
+        for path in args.scale_sigma:
+            for mode in args.modes:
+                for r in scale_observability(path, mode, preset=args.preset, overrides=args.conf,
+                                             duration_s=args.duration):
+                    print(f"{r['flight']:>40} | {r['mode']:>5} | {r['t_s']:>6.1f} | {r['speed_err_pct']:>+11.2f} | "
+                          f"{r['sigma_pct']:>7.2f}", flush=True)
+        return 0
     if args.imu_consistency:
         print("IMU error / sensor.yaml model sigma (1 = consistent), preintegrated from the true state")
         print(f"{'flight':>40} | {'dt_s':>5} | {'rot_err':>9} | {'x model':>7} | {'vel_err':>9} | {'x model':>7}")
@@ -344,8 +406,6 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     rows: list[dict[str, Any]] = []
     for f in args.load_rows:
-        import json
-
         rows += [{k: (math.inf if v is None else v) for k, v in json.loads(line).items()}  # inf was saved as null
                  for line in f.read_text().splitlines() if line.strip()]
     if not args.no_synthetic:
@@ -362,7 +422,7 @@ def main(argv: list[str] | None = None) -> int:
                 for seed in seeds:
                     for mode in [m for m in args.modes if m != "baro"] or ["none"]:
                         with_range = MODES[mode][0]
-                        conf = make_conf(args.preset, {"use_range": with_range,
+                        conf = make_conf(args.preset, {**args.conf, "use_range": with_range,
                                                        "imu": {"acc_bias_calib": SYNTH_ACC_BIAS}})
                         truth, ev = _synthetic_events(tex, gsd, cam, pattern, duration, seed, degraded, with_range)
                         row = _evaluate(cam, conf, ev, truth)
@@ -379,14 +439,13 @@ def main(argv: list[str] | None = None) -> int:
         fl = Flight.open(path)
         for mode in args.modes:
             with_range, with_baro = MODES[mode]
-            conf = conf_for_flight(make_conf(args.preset, {"use_range": with_range, "use_baro": with_baro}), fl)
+            conf = conf_for_flight(make_conf(args.preset, {**args.conf, "use_range": with_range,
+                                                           "use_baro": with_baro}), fl)
             row = _evaluate(fl.camera, conf, flight_events(fl, use_range=with_range, use_baro=with_baro),
                             _flight_truth(fl))
             row.update(flight=path.name, mode=mode)
             rows.append(row)
             if args.save_rows is not None:
-                import json
-
                 with args.save_rows.open("a") as f:
                     f.write(json.dumps({k: (None if isinstance(v, float) and not math.isfinite(v) else v)
                                         for k, v in row.items()}) + "\n")

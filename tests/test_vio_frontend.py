@@ -119,3 +119,30 @@ def test_textureless_frame_is_reported():
         ft = fe.process(i * 41_666_667, flat)
     assert ft.textureless
     assert len(ft.ids) == 0
+
+
+def test_top_up_searches_only_the_cells_short_of_corners(texture):
+    """``_detect`` fills the grid cells under their cap and no others, with the corners a search of the
+    whole frame finds there (the search box is the short cells' bounding box)."""
+    tex, gsd = texture
+    cam = camera()
+    traj = make_trajectory(Pattern.FIGURE8, duration_s=10.0, altitude=50.0)
+    img = GroundRenderer(tex, gsd, cam).render(traj.pose(1.0))
+    conf = FrontendConf()
+    fe = Frontend(cam, conf)
+    every = fe._detect(img, conf.max_features)  # empty grid: the whole frame
+    h, w = img.shape[:2]
+    cells = fe._cells(every, w, h)
+    emptied = [0, 1, conf.grid_rows]  # the top-left corner of the grid: rows 0-1 of column 0, row 0 of column 1
+    fe._px = every[~np.isin(cells, emptied)]
+    cap = -(-conf.max_features // (conf.grid_cols * conf.grid_rows))
+    have = np.bincount(fe._cells(fe._px, w, h), minlength=conf.grid_cols * conf.grid_rows)
+    new = fe._detect(img, conf.max_features)
+    got = fe._cells(new, w, h)
+    assert set(got.tolist()) <= set(np.flatnonzero(have < cap).tolist())  # only cells short of their cap
+    assert set(emptied) <= set(got.tolist())
+    assert (np.bincount(got, minlength=len(have)) + have).max() <= cap
+    # in the emptied cells, the corners the full-frame search found there (to GFTT's sub-pixel rounding)
+    mine, theirs = new[np.isin(got, emptied)], every[np.isin(cells, emptied)]
+    d = np.linalg.norm(mine[:, None] - theirs[None], axis=2).min(axis=1)
+    assert np.median(d) < 0.5

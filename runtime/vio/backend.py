@@ -31,8 +31,17 @@ Factors per keyframe k (a fixed-lag factor graph in the sense of the FoundLoc pa
   ground) then carries the ground's height between keyframes. There nothing measures the camera's height
   over ``G[k]``, so the landmark ties are scale-invariant (``relief_factor``): a metric tie pulls the scale
   down with every landmark (measured with the bias-prior and flow-velocity fixes, 1 km lawnmowers at 80 and 50 m: scale
-  error 2.34 / 2.35 % before, 1.22 / 0.02 % after; the 80 m one's remaining error is its first straight leg,
-  where the ground walk lets a 2-sigma calibration error move the scale until the bias is learned).
+  error 2.34 / 2.35 % before, 1.22 / 0.02 % after). What is left there is the information: in a straight
+  cruise at constant speed nothing measures the scale (the IMU sees no acceleration, the baro no height
+  change), so it holds only what the initial height prior (10 %) gave. Measured on that lawnmower (80 m, first
+  leg 500 m straight), the speed's marginal sigma at 12.8 s: 8.3 % from a full batch over all data since the
+  start (``lag_s`` 100), i.e. no information gained; 7.4 % in the 3 s window with
+  ``LandmarkWindow.OLDEST_KEYFRAME``; but 2.1 % with the default ``LAST_SEEN``, whose speed error was then
+  -3.1 % (full batch -0.3 %). So the default window *manufactures* scale information when keyframes are
+  marginalised under landmarks that stay (the inconsistency of sliding-window estimators that first-estimate
+  Jacobians address), and is confidently wrong by 1.5 of its own sigmas until the first turn makes the
+  scale observable (``bench/vio.py --scale-sigma``). ``OLDEST_KEYFRAME`` is consistent there, but its scale
+  is then free along the leg and the flight's scale error is no better (1.37 %).
 
 The window is a ``BatchFixedLagSmoother`` (Levenberg-Marquardt over the window, marginalisation of
 everything older than ``lag_s`` into a Gaussian prior), so the cost per keyframe stays bounded. Its iterations
@@ -51,8 +60,8 @@ damps, so a rounding-negative pivot aborts the update. Raising the parallax and 
 landmarks (2 deg, 3 views) lifted the smallest eigenvalue only to 4e-3 and did not stop the failures;
 iSAM2 with QR (which factors the Jacobian, cond 4e6) had none but ran at 16 frames/s; Levenberg-Marquardt
 adds a damping term to the diagonal and retries on a failed factorisation, and the batch smoother's
-marginalisation falls back from Cholesky to QR, so it had none at about half iSAM2's speed, within the
-frame-rate budget. iSAM2 stays selectable (with QR by default, ``BackendConf.factorization``).
+marginalisation falls back from Cholesky to QR, so it had none, then at about half iSAM2's speed (before the
+converged stop above). iSAM2 stays selectable (with QR by default, ``BackendConf.factorization``).
 """
 
 from __future__ import annotations
@@ -271,24 +280,40 @@ class Backend:
         Until that last update the new variables' timestamps are held at ``ts_prev`` (the previous keyframe's), so
         that nothing leaves the window before it has converged, as in one smoother update: the marginal prior
         keeps the linearisation point its variables have then (first-estimate Jacobians), which should be the
-        converged one, not the first iteration's."""
+        converged one, not the first iteration's.
+
+        The continuation's damped search is capped too: an iteration gives up after ``lm_max_retries`` failed
+        trials (damping x10 each), or one more than the first iteration needed, instead of climbing to
+        ``lambdaUpperBound`` (10 trials from 1e-5). Those late searches were where a barometer-only window
+        spent its time: its scale is weakly observed, so an undamped step fails more often. Measured on the
+        1 km matrix flights (``bench/vio.py``, baro): lawnmower snow 19.7 -> 30.3 fps, eight rain 20.7 -> 27.9
+        fps, drift and scale within the spread that any change of the damping schedule gives there. A fixed
+        cap alone is not enough: on the integration tests' 160x128 flight (eight, 60 m, seed 4) a window that
+        needed damping 1e-1 was left unconverged by a 1e-2 cap, marginalised, and the track diverged silently
+        (drift 106 %); so the cap follows the first iteration's damping. The first iteration keeps the full
+        search: a new keyframe's window may need the damping. The last update only marginalises."""
         assert isinstance(self.smoother, gtsam.BatchFixedLagSmoother)
         params = self.smoother.params()
-        n_max, lambda_max = params.getMaxIterations(), params.getlambdaUpperBound()
+        n_max, lambda_max, error_tol = params.getMaxIterations(), params.getlambdaUpperBound(), params.getErrorTol()
         empty = gtsam.NonlinearFactorGraph(), gtsam.Values()
         try:
             params.setMaxIterations(1)
-            self._update(g, vals, {key: min(t, ts_prev) for key, t in stamps.items()}, retry_qr)
+            first = self._update(g, vals, {key: min(t, ts_prev) for key, t in stamps.items()}, retry_qr)
             if n_max > 1 and not self._converged():
+                # one decade past the damping the first iteration's step needed (its trials - 1), at least
+                # lm_max_retries decades
+                decades = max(self.conf.backend.lm_max_retries, first.getIntermediateSteps())
                 params.setMaxIterations(n_max - 1)
+                params.setlambdaUpperBound(params.getlambdaInitial() * params.getlambdaFactor() ** decades)
                 self._update(*empty, {}, retry_qr)
-            # the window is at its minimum: one undamped step at most (no damped search), then the marginalisation
-            params.setMaxIterations(1)
-            params.setlambdaUpperBound(params.getlambdaInitial())
+            # the window is at its minimum: only the marginalisation (an error at or under errorTol ends the
+            # smoother's optimize() before its first linearisation)
+            params.setErrorTol(math.inf)
             self._update(*empty, stamps, retry_qr)
         finally:
             params.setMaxIterations(n_max)
             params.setlambdaUpperBound(lambda_max)
+            params.setErrorTol(error_tol)
 
     def _converged(self) -> bool:
         """Whether more iterations of the window would not gain anything worth an elimination each.

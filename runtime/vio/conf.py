@@ -38,7 +38,8 @@ class LandmarkWindow(enum.Enum):
     """When a landmark leaves the fixed-lag window (is marginalised); see ``Backend._landmark_stamp``."""
 
     # one lag after it was last seen: a long track keeps its long-baseline constraints (the accurate choice;
-    # measured: on short low-resolution flights the other loses scale, 3.4 % -> 26 % on the integration flight)
+    # measured before the ground chain: on short low-resolution flights the other lost scale, 3.4 % -> 26 % on the
+    # integration flight; since then no worse there, but see backend.py: this one invents scale information)
     LAST_SEEN = "last-seen"
     # with its oldest observing keyframe: the marginal prior stays on poses only and sparse, ~4x cheaper per
     # keyframe at 640x512 24 Hz (bench/realtime.py); a track outliving the window restarts as a new landmark
@@ -129,6 +130,7 @@ class BackendConf:
     covariance_every_s: float = 1.0  # the marginal covariance costs more than an update; IMU growth between
     factorization: Factorization = Factorization.QR
     lm_lambda_initial: float = 1e-5  # Levenberg-Marquardt damping at each keyframe's first iteration
+    lm_max_retries: int = 3  # failed damped trials before a continuation iteration stops (Backend._optimise)
     landmark_window: LandmarkWindow = LandmarkWindow.LAST_SEEN
 
     def __post_init__(self) -> None:

@@ -108,31 +108,46 @@ class Frontend:
         if n_want <= 0:
             return np.zeros((0, 2), np.float32)
         h, w = img.shape[:2]
-        mask = np.full((h, w), 255, np.uint8)
-        for x, y in self._px:
-            cv2.circle(mask, (int(x), int(y)), c.min_distance_px, 0, -1)
-        pts = cv2.goodFeaturesToTrack(img, maxCorners=4 * c.max_features, qualityLevel=c.quality_level,
-                                      minDistance=c.min_distance_px, mask=mask, blockSize=c.block_size)
-        if pts is None:
-            return np.zeros((0, 2), np.float32)
-        pts = pts.reshape(-1, 2)
-        # Grid bucketing: cap each cell so that corners cover the whole view (strongest first, as GFTT sorts).
-        cell = (np.minimum(pts[:, 0] * c.grid_cols // w, c.grid_cols - 1) * c.grid_rows
-                + np.minimum(pts[:, 1] * c.grid_rows // h, c.grid_rows - 1)).astype(int)
+        cap = int(np.ceil(c.max_features / (c.grid_cols * c.grid_rows)))
         have = np.zeros(c.grid_cols * c.grid_rows, int)
         if len(self._px):
-            pc = (np.minimum(self._px[:, 0] * c.grid_cols // w, c.grid_cols - 1) * c.grid_rows
-                  + np.minimum(self._px[:, 1] * c.grid_rows // h, c.grid_rows - 1)).astype(int)
-            np.add.at(have, np.clip(pc, 0, len(have) - 1), 1)
-        cap = int(np.ceil(c.max_features / (c.grid_cols * c.grid_rows)))
+            np.add.at(have, self._cells(self._px, w, h), 1)
+        short = np.flatnonzero(have < cap)
+        if short.size == 0:
+            return np.zeros((0, 2), np.float32)
+        # Only the grid cells short of corners are searched: the corner response is most of a frame's
+        # detection cost, and in cruise the short cells are the strip where new ground enters the view.
+        col, row = short // c.grid_rows, short % c.grid_rows
+        margin = c.block_size  # the response near the box's edge needs the pixels beyond it
+        x0, x1 = (int(col.min()) * w) // c.grid_cols, -(-(int(col.max()) + 1) * w // c.grid_cols)
+        y0, y1 = (int(row.min()) * h) // c.grid_rows, -(-(int(row.max()) + 1) * h // c.grid_rows)
+        bx0, by0, bx1, by1 = max(x0 - margin, 0), max(y0 - margin, 0), min(x1 + margin, w), min(y1 + margin, h)
+        mask = np.zeros((h, w), np.uint8)
+        mask[y0:y1, x0:x1] = 255
+        for x, y in self._px:
+            cv2.circle(mask, (int(x), int(y)), c.min_distance_px, 0, -1)
+        pts = cv2.goodFeaturesToTrack(img[by0:by1, bx0:bx1], maxCorners=4 * c.max_features,
+                                      qualityLevel=c.quality_level, minDistance=c.min_distance_px,
+                                      mask=mask[by0:by1, bx0:bx1], blockSize=c.block_size)
+        if pts is None:
+            return np.zeros((0, 2), np.float32)
+        pts = pts.reshape(-1, 2) + np.array([bx0, by0], np.float32)
+        # Grid bucketing: cap each cell so that corners cover the whole view (strongest first, as GFTT sorts).
         keep = []
-        for i, ci in enumerate(cell):
+        for i, ci in enumerate(self._cells(pts, w, h)):
             if have[ci] < cap:
                 keep.append(i)
                 have[ci] += 1
                 if len(keep) >= n_want:
                     break
         return pts[keep].astype(np.float32)
+
+    def _cells(self, px: NDArray[np.float32], w: int, h: int) -> NDArray[np.int_]:
+        """Grid cell of each pixel position (column-major: ``col * grid_rows + row``)."""
+        c = self.conf
+        col = np.clip(px[:, 0] * c.grid_cols // w, 0, c.grid_cols - 1)
+        row = np.clip(px[:, 1] * c.grid_rows // h, 0, c.grid_rows - 1)
+        return (col * c.grid_rows + row).astype(int)
 
     def _ransac(self, uv0: F64, uv1: F64) -> NDArray[np.bool_]:
         c = self.conf
