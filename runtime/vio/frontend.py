@@ -23,6 +23,7 @@ RANSAC (5-point, same 1.5 px threshold) rejects only 76 % of the outliers. Homog
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -142,7 +143,7 @@ class Frontend:
                     break
         return pts[keep].astype(np.float32)
 
-    def _cells(self, px: NDArray[np.float32], w: int, h: int) -> NDArray[np.int_]:
+    def _cells(self, px: NDArray[Any], w: int, h: int) -> NDArray[np.int_]:
         """Grid cell of each pixel position (column-major: ``col * grid_rows + row``)."""
         c = self.conf
         col = np.clip(px[:, 0] * c.grid_cols // w, 0, c.grid_cols - 1)
