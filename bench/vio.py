@@ -300,13 +300,14 @@ def scale_observability(path: Path, mode: str, every_s: float = 5.0, preset: str
         be = vio.backend
         est = be.smoother.calculateEstimate()
         v = est.atVector(V(be.k))
-        d = v / np.linalg.norm(v)
+        speed = float(np.linalg.norm(v))
+        d = v / speed
         cov = gtsam.Marginals(be.smoother.getFactors(), est).marginalCovariance(V(be.k))
         i = int(np.clip(np.searchsorted(gt.t_ns, t), 0, len(gt.t_ns) - 1))
-        speed = float(np.linalg.norm(gt.v_enu[i]))
+        true_speed = float(np.linalg.norm(gt.v_enu[i]))
         out.append({"flight": path.name, "mode": mode, "t_s": (t - gt.t_ns[0]) * 1e-9,
-                    "speed_err_pct": 100.0 * (float(np.linalg.norm(v)) / speed - 1.0),
-                    "sigma_pct": 100.0 * math.sqrt(float(d @ cov @ d)) / float(np.linalg.norm(v))})
+                    "speed_err_pct": 100.0 * (speed / true_speed - 1.0),
+                    "sigma_pct": 100.0 * math.sqrt(float(d @ cov @ d)) / speed})
     return out
 
 

@@ -110,9 +110,7 @@ class Frontend:
             return np.zeros((0, 2), np.float32)
         h, w = img.shape[:2]
         cap = int(np.ceil(c.max_features / (c.grid_cols * c.grid_rows)))
-        have = np.zeros(c.grid_cols * c.grid_rows, int)
-        if len(self._px):
-            np.add.at(have, self._cells(self._px, w, h), 1)
+        have = np.bincount(self._cells(self._px, w, h), minlength=c.grid_cols * c.grid_rows)
         short = np.flatnonzero(have < cap)
         if short.size == 0:
             return np.zeros((0, 2), np.float32)
@@ -214,8 +212,8 @@ class Frontend:
         textureless = n_inliers < c.min_tracked and len(self._ids) < c.min_tracked
         # keyframe decision
         parallax, ratio = 0.0, 0.0
+        common, kf = self._at_keyframe()
         if self._kf_t_ns is not None and len(self._kf_ids):
-            common, kf = self._at_keyframe()
             ratio = int(common.sum()) / max(len(self._kf_ids), 1)
             if common.any():
                 disp = uv[common] - self._rotate(kf, self._R_cur_kf)
@@ -223,17 +221,15 @@ class Frontend:
         dt = (t_ns - self._kf_t_ns) * 1e-9 if self._kf_t_ns is not None else np.inf
         is_kf = self._kf_t_ns is None or (dt >= c.kf_min_dt_s and (
             parallax >= c.kf_parallax_px or ratio < c.kf_min_track_ratio or dt >= c.kf_max_dt_s))
-        if is_kf and len(self._kf_ids) and len(self._ids) >= 8:
-            # Slow KLT drift (sliding along an edge) passes the frame-to-frame test; the larger baseline
-            # since the last keyframe exposes it.
-            common_mask, kf = self._at_keyframe()
-            if common_mask.sum() >= 8:
-                inl = self._ransac(kf, uv[common_mask])
-                bad = np.flatnonzero(common_mask)[~inl]
-                if len(bad):
-                    keep = np.ones(len(self._ids), bool)
-                    keep[bad] = False
-                    self._ids, self._px, uv = self._ids[keep], self._px[keep], uv[keep]
+        # Slow KLT drift (sliding along an edge) passes the frame-to-frame test; the larger baseline since the
+        # last keyframe exposes it.
+        if is_kf and len(self._ids) >= 8 and common.sum() >= 8:
+            inl = self._ransac(kf, uv[common])
+            bad = np.flatnonzero(common)[~inl]
+            if len(bad):
+                keep = np.ones(len(self._ids), bool)
+                keep[bad] = False
+                self._ids, self._px, uv = self._ids[keep], self._px[keep], uv[keep]
         if is_kf:
             order = np.argsort(self._ids, kind="stable")
             self._kf_ids, self._kf_uv = self._ids[order], uv[order]
