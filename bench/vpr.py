@@ -2,6 +2,8 @@
 
     python bench/vpr.py            # full: 1e3, 1e4, 1e5 tiles
     python bench/vpr.py --quick    # fewer repeats, 1e3 and 1e4 tiles
+    python bench/vpr.py --profile  # where a bf16 frame's time goes
+    python bench/vpr.py --ceiling 8 --gap 30   # the extractor beside this host's own kernel rates, 8 times
 
 Extractor: the FoundLoc paper's setting, DINO ViT-S/8 at 224x298, up to layer 9 (0-indexed block), key
 facet, with random weights (speed does not depend on the weight values), fp32 and bf16, on ``--threads``
@@ -22,12 +24,13 @@ Paper anchors (FoundLoc, Jetson Xavier NX GPU): extractor 1.934 Hz, VLAD 0.107 s
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import statistics
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -128,6 +131,74 @@ def profile_extractor(threads: int, n: int) -> list[tuple[str, float, float]]:
     return rows
 
 
+def _work(tokens: int, dim: int, hidden: int, heads: int, blocks: int) -> tuple[float, float, float]:
+    """(matmul flops, exponentials, GELUs) of one frame through ``blocks`` ViT blocks and the next block's
+    one-facet projection: the work no implementation can skip."""
+    per_block = 2 * tokens * dim * (3 * dim + dim + 2 * hidden) + 4 * tokens * tokens * dim  # linears + QK^T, PV
+    return blocks * per_block + 2 * tokens * dim * dim, blocks * heads * tokens * tokens, blocks * tokens * hidden
+
+
+def bench_ceiling(threads: int, rounds: int, gap_s: float) -> Iterator[dict[str, float]]:
+    """The extractor against what this host can do at the same moment, ``rounds`` times ``gap_s`` apart.
+
+    Each round times, 15 times interleaved, one frame of the default (packed bf16) extractor on ``threads``
+    threads, the host's bf16 matmuls (the model's own four linear shapes and a 2048^3 product, pre-packed,
+    no epilogue, 3 calls each) and its exp and GELU on cache-resident buffers (20 calls back to back). From
+    the medians (the best matmul shape's)
+    it builds the "ideal" frame:
+    every matmul at that rate, every softmax exponential and GELU at theirs, and nothing else (no layer norm,
+    no softmax sums, no data movement, no thread synchronisation). An implementation built from kernels no
+    faster than these would not beat it, so ``ideal Hz`` bounds what better code could reach at that moment,
+    and ``achieved / ideal`` says how close the code is. Medians of interleaved samples, because this host's
+    speed moves within seconds (a 2048^3 matmul's median has been 0.8 and 2.6 TF/s ten seconds apart)."""
+    import torch
+    import torch.nn.functional as F  # noqa: N812 - the torch idiom
+
+    from runtime.features import Backend, ExtractorConf, Facet, Precision, random_vit_extractor
+
+    torch.set_num_threads(threads)
+    conf = ExtractorConf(backend=Backend.DINO_V1, layer=9, facet=Facet.KEY, input_hw=(224, 298),
+                         precision=Precision.BF16, threads=threads)
+    ex = random_vit_extractor(conf, "dino_vits8")
+    img = (np.random.default_rng(0).random((224, 298, 3)) * 255).astype(np.uint8)
+    tokens, dim, hidden, heads = 1 + 28 * 37, 384, 1536, 6  # ViT-S/8 at 224x298: CLS + 28 x 37 patches
+    flops, exps, gelus = _work(tokens, dim, hidden, heads, conf.layer)
+    linear = torch.ops.mkldnn._linear_pointwise
+    shapes = [(1040, 384, 1152), (1040, 384, 384), (1040, 384, 1536), (1040, 1536, 384), (2048, 2048, 2048)]
+    mats = []
+    for m, k, n in shapes:
+        w = torch.randn(n, k).bfloat16()
+        mats.append((torch.randn(m, k).bfloat16(), torch.ops.mkldnn._reorder_linear_weight(w, m),
+                     torch.zeros(n).bfloat16(), 2.0 * m * k * n))
+    scores = -torch.rand(256, 1088) * 20  # a softmax block's shifted scores: 1.1 MB, stays in cache
+    expd = torch.empty_like(scores)
+    pre = torch.randn(256, 1536).bfloat16()
+    with torch.inference_mode():
+        for _ in range(3):
+            ex(img)
+        for r in range(rounds):
+            if r:
+                time.sleep(gap_s)
+            samples: list[list[float]] = [[] for _ in range(len(mats) + 3)]
+            for _ in range(15):
+                # (job, calls): the small kernels back to back, so that the per-call time is theirs and not a
+                # cold start's
+                jobs: list[tuple[Callable[[], object], int]] = [
+                    (lambda: ex(img), 1), (lambda: torch.exp(scores, out=expd), 20), (lambda: F.gelu(pre), 20)]
+                jobs += [(functools.partial(linear, a, w, b, "none", [], ""), 3) for a, w, b, _f in mats]
+                for (job, calls), out in zip(jobs, samples, strict=True):
+                    t = time.perf_counter()
+                    for _ in range(calls):
+                        job()
+                    out.append((time.perf_counter() - t) / calls)
+            frame, t_exp, t_gelu, *t_mats = (statistics.median(x) for x in samples)
+            rate = max(f / t for (_a, _w, _b, f), t in zip(mats, t_mats, strict=True))
+            exp_rate, gelu_rate = scores.numel() / t_exp, pre.numel() / t_gelu
+            ideal = flops / rate + exps / exp_rate + gelus / gelu_rate
+            yield {"hz": 1 / frame, "gflops": rate / 1e9, "gexp": exp_rate / 1e9,
+                   "ggelu": gelu_rate / 1e9, "ideal_hz": 1 / ideal, "ratio": ideal / frame}
+
+
 def bench_vlad(n: int) -> tuple[float, float]:
     from runtime.vpr.vlad import l2n, vlad
 
@@ -225,6 +296,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--dim", type=int, default=1024, help="descriptor dimension for search (PCA-reduced VLAD)")
     ap.add_argument("--extractor-only", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--ceiling", type=int, metavar="ROUNDS", default=0,
+                    help="ROUNDS times, --gap seconds apart: the default extractor's rate beside the host's matmul, "
+                         "exp and GELU rates at the same moment and the ideal frame rate they allow, then exit")
+    ap.add_argument("--gap", type=float, default=60.0, help="seconds between --ceiling rounds")
     ap.add_argument("--profile", action="store_true",
                     help="print where a packed bf16 frame's time goes (op classes) and exit")
     args = ap.parse_args(argv)
@@ -232,6 +307,19 @@ def main(argv: list[str] | None = None) -> int:
         print("| op class | ms per frame | share |\n|---|---:|---:|")
         for label, ms, share in profile_extractor(args.threads, 10):
             print(f"| {label} | {ms:.1f} | {share:.0%} |")
+        return 0
+    if args.ceiling:
+        if "OMP_WAIT_POLICY" not in os.environ:  # must be set before torch starts OpenMP
+            child = [sys.executable, __file__, "--ceiling", str(args.ceiling), "--gap", str(args.gap),
+                     "--threads", str(args.threads)]
+            return subprocess.run(child, env={**os.environ, "OMP_WAIT_POLICY": "ACTIVE"}, check=False).returncode
+        print(f"packed bf16 ViT-S/8 224x298 L9 key, {args.threads} threads, "
+              f"OMP_WAIT_POLICY={os.environ['OMP_WAIT_POLICY']}\n")
+        print("| UTC | extractor Hz | bf16 matmul GF/s | exp G/s | GELU G/s | ideal Hz | achieved / ideal |\n"
+              "|---|---:|---:|---:|---:|---:|---:|", flush=True)
+        for row in bench_ceiling(args.threads, args.ceiling, args.gap):
+            print(f"| {time.strftime('%H:%M:%S', time.gmtime())} | {row['hz']:.2f} | {row['gflops']:.0f} | "
+                  f"{row['gexp']:.2f} | {row['ggelu']:.2f} | {row['ideal_hz']:.2f} | {row['ratio']:.0%} |", flush=True)
         return 0
     n_rep = 5 if args.quick else 25
     if args.extractor_only:  # child process: OMP_WAIT_POLICY must be set before torch starts OpenMP
