@@ -125,6 +125,11 @@ class BackendError(RuntimeError):
     """The optimisation failed or its result is implausible; the estimator must reset."""
 
 
+class InconsistentStateError(BackendError):
+    """The window's state contradicts its measurements (``Backend._check_images``): its velocity and scale are
+    not to be carried into the next window."""
+
+
 @dataclass
 class KfState:
     t_ns: int
@@ -167,6 +172,8 @@ class Backend:
         self.lm_params = lm
         self.started = False
         self.qr_retries = 0  # updates that Cholesky failed and QR completed (see _update)
+        self.window_residual_px: float | None = None  # the last window's typical reprojection residual
+        self._inconsistent = 0  # keyframes in a row over BackendConf.max_window_residual_px
         self._oldest_stamp = conf.backend.landmark_window is LandmarkWindow.OLDEST_KEYFRAME
 
     # --- lifecycle ----------------------------------------------------------------------------------
@@ -195,6 +202,7 @@ class Backend:
         self.z_ground = z_ground
         self._gyro_bias0 = np.asarray(bias_gyro, float)
         self._cov_t_ns = t_ns
+        self.window_residual_px, self._inconsistent = None, 0
         pose = gtsam.Pose3(T_odom_body)
         ba0, ba_sigma = c.imu.acc_bias_prior()
         bias = gtsam.imuBias.ConstantBias(np.asarray(ba0, float), np.asarray(bias_gyro, float))
@@ -407,6 +415,7 @@ class Backend:
             else:
                 del self.kf_pose[kk]
         self._check()
+        self._check_images(est)
         self.cov = self._covariance(est, k, pim)
         self._forget(ts)
         return self._state(t_ns, k, n_visual)
@@ -558,6 +567,38 @@ class Backend:
             raise BackendError(f"implausible state: |v|={np.linalg.norm(self.vel):.1f} m/s, "
                                  f"|ba|={np.linalg.norm(self.bias.accelerometer()):.2f}, "
                                  f"|bg|={np.linalg.norm(self.bias.gyroscope()):.3f}")
+
+    def _check_images(self, est: gtsam.Values) -> None:
+        """Reset a window that no longer explains its images (``BackendConf.max_window_residual_px``).
+
+        Why: a window can converge to, or be marginalised at, a wrong state that is still plausible to
+        ``_check``: on the 160x128 test flight, with the damped search capped too low, the scale grew tenfold
+        over 20 s at ordinary speeds and biases, and nothing reset. The images notice at once: the projection
+        factors' mean Huber loss per observation rose from ~0.1 to 5 within 1.6 s of the start and to 50 later,
+        while a converged window keeps it near 0.15 (0.5 px). The residual is read as the one whose Huber loss is
+        that mean (``r = sqrt(2 e)`` below the Huber corner ``k``, ``e / k + k / 2`` above), in pixels, so the
+        threshold is on the scale of the landmark gate (``max_reproj_px``). A few keyframes in a row, because one
+        window can be briefly poor (a burst of mistracked points before the Huber loss and the gate drop them)."""
+        bc = self.conf.backend
+        if bc.max_window_residual_px <= 0:
+            return
+        factors = self.smoother.getFactors()
+        total, n = 0.0, 0
+        for i in range(factors.size()):
+            f = factors.at(i)
+            if isinstance(f, gtsam.GenericProjectionFactorCal3_S2):
+                total += f.error(est)
+                n += 1
+        if n == 0:
+            self.window_residual_px = None
+            return
+        e, k = total / n, bc.huber_k
+        r = math.sqrt(2.0 * e) if e <= 0.5 * k * k else e / k + 0.5 * k
+        self.window_residual_px = r * bc.pixel_sigma
+        self._inconsistent = self._inconsistent + 1 if self.window_residual_px > bc.max_window_residual_px else 0
+        if self._inconsistent >= bc.inconsistent_keyframes:
+            raise InconsistentStateError(f"window inconsistent with its images: typical reprojection residual "
+                               f"{self.window_residual_px:.1f} px at {self._inconsistent} keyframes in a row")
 
     def _covariance(self, est: gtsam.Values, k: int, pim: gtsam.PreintegratedCombinedMeasurements) -> F64:
         due = (self.kf_t[k] - self._cov_t_ns) * 1e-9 >= self.conf.backend.covariance_every_s

@@ -126,6 +126,15 @@ class BackendConf:
     max_speed_mps: float = 80.0
     max_acc_bias: float = 1.5
     max_gyro_bias: float = 0.2
+    # Consistency with the images (``Backend._check_images``): the estimator resets when the converged window's
+    # typical reprojection residual (the residual whose Huber loss is the window's mean) exceeds this many pixels
+    # at ``inconsistent_keyframes`` keyframes in a row; 0 turns the check off. The default is the landmark gate
+    # (``max_reproj_px``): the typical observation at the gate. Measured, windows that explain their images:
+    # median 0.57 px, 99th percentile 1.34 px, at most 1.74 px (eight, rain, 80 m) over the 24 runs of the VIO
+    # matrix (3426 keyframes); a window marginalised before it converged and then diverging (scale error 955 %)
+    # passed 4 px 1.6 s after its start and 40 px later, while every other check (speed, biases) still passed.
+    max_window_residual_px: float = 4.0
+    inconsistent_keyframes: int = 3
     covariance: bool = True
     covariance_every_s: float = 1.0  # the marginal covariance costs more than an update; IMU growth between
     factorization: Factorization = Factorization.QR

@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 from runtime.camera import PinholeRadTan
 from runtime.frames import make_T
 from runtime.types import Keyframe, VioEstimate, VioStatus
-from runtime.vio.backend import Backend, BackendError, KfState
+from runtime.vio.backend import Backend, BackendError, InconsistentStateError, KfState
 from runtime.vio.conf import VioConf
 from runtime.vio.frontend import FrameTracks, Frontend
 from runtime.vio.imu import ImuBuffer, preintegration_params
@@ -68,7 +68,8 @@ class VioEstimator:
         self._pim: gtsam.PreintegratedCombinedMeasurements | None = None
         self._degraded_since: int | None = None
         self._prev_tracks: FrameTracks | None = None
-        self._resume: tuple[F64, F64, F64] | None = None  # pose, velocity, gyro bias after a reset
+        # pose, velocity (None: not to be trusted), gyro bias after a reset
+        self._resume: tuple[F64, F64 | None, F64] | None = None
         self._last_kf_image: NDArray[np.uint8] | None = None
         self._align: FlowAlignment | None = None
         self._reset_times: list[int] = []
@@ -143,12 +144,14 @@ class VioEstimator:
         try:
             return self._process(t_ns, image)
         except BackendError as exc:
-            return self._reset(t_ns, image, str(exc))
+            return self._reset(t_ns, image, str(exc), trust_velocity=not isinstance(exc, InconsistentStateError))
 
-    def _reset(self, t_ns: int, image: NDArray[np.uint8], why: str) -> VioEstimate:
+    def _reset(self, t_ns: int, image: NDArray[np.uint8], why: str, trust_velocity: bool = True) -> VioEstimate:
         """Restart the window. A *soft* restart (the first within ``soft_reset_window_s``) keeps the tracks
         and starts a new window at the last estimate with broadened priors; repeated failures fall back
-        to a full re-initialisation (frontend too), still continuous in the odometry frame."""
+        to a full re-initialisation (frontend too), still continuous in the odometry frame. A window that
+        contradicted its images (``trust_velocity`` False) gets the full re-initialisation at once, which
+        measures the velocity again (from the flow and the range or barometer) instead of taking the wrong one."""
         self.stats.resets += 1
         self.stats.reasons.append(f"{t_ns}: reset: {why.strip().splitlines()[0]}")
         last, kf = self._last, self._last_kf
@@ -160,7 +163,7 @@ class VioEstimator:
         T = last.T_odom_body if last is not None else np.eye(4)
         v = last.v_odom if last is not None else np.zeros(3)
         if last is not None and kf is not None and self._prev_tracks is not None and len(recent) == 0 \
-                and np.isfinite(T).all() and np.isfinite(v).all():
+                and trust_velocity and np.isfinite(T).all() and np.isfinite(v).all():
             z_ground = self.backend.z_ground
             try:
                 new_kf = self.backend.start(t_ns, T, v, 1.0, 0.02, kf.bias_gyro, z_ground, 1e-3, 1e-3,
@@ -173,7 +176,7 @@ class VioEstimator:
             except BackendError:
                 pass
         if last is not None and kf is not None:
-            self._resume = (T, v, kf.bias_gyro)
+            self._resume = (T, v if trust_velocity else None, kf.bias_gyro)
         self.backend.started = False
         self.frontend.reset()
         return VioEstimate(t_ns, T, v, np.eye(6) * 1e2, VioStatus.RESET, False)
@@ -263,9 +266,14 @@ class VioEstimator:
         if res is None:
             return None
         rng = self._recent(self._range, t_ns)
+        # whether the velocity must be measured afresh (a first start, or a reset that distrusts the last one)
+        fresh_v = self._resume is None or self._resume[1] is None
         if self._resume is not None:
-            T0, v0, bg = self._resume
+            T0, v_resume, bg = self._resume
             v_sigma, tilt_sigma, pos_sigma, yaw_sigma = 3.0, c.init.moving_tilt_sigma_rad, 1.0, 0.02
+            v0 = v_resume if v_resume is not None else res.v_odom
+            if v_resume is None:
+                v_sigma = res.v_sigma
             if res.static:
                 v0, v_sigma = np.zeros(3), 0.05
             else:
@@ -282,7 +290,7 @@ class VioEstimator:
         ground_sigma: float | None = None  # starts the ground chain (Backend.start)
         baro = self._recent(self._baro, t_ns)
         agl_baro = baro - c.init.baro_ground_m if baro is not None and c.init.baro_agl else None
-        if not res.static and rng is None and self._resume is None and agl_baro is not None and agl_baro > 2.0:
+        if not res.static and rng is None and fresh_v and agl_baro is not None and agl_baro > 2.0:
             # in motion, no rangefinder, a barometer: the flow velocity scaled by the baro height
             v = self._flow_velocity(tracks, R_cur_prev, t_ns, t_prev, T0, agl_baro)
             if v is None:

@@ -1,0 +1,124 @@
+"""The VIO resets a window that no longer explains its images (``Backend._check_images``), and does not on
+healthy flights.
+
+The divergence is the real one found while tuning the smoother (``Backend._optimise``): with the continuation's
+damped search capped at a fixed 1e-2, the first windows of this simulated 160x128 flight were marginalised
+before they converged and the scale grew tenfold at ordinary speeds and biases (drift ~100 %), with no reset.
+Here the cap is forced the same way (the first iteration reports no damped trials), until the first reset.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from mapbuild.simulate import Pattern
+    from mapbuild.simulate import run as simulate
+    from mapbuild.synthmap import SynthMapConf
+    from mapbuild.synthmap import run as synth
+
+    d = tmp_path_factory.mktemp("vio_health")
+    ortho = synth(SynthMapConf(size_m=400.0, seed=3, origin=(500000.0, 5300000.0)), d / "a.tif")
+    return Path(simulate({"trajectory": {"pattern": Pattern.EIGHT, "altitude_m": 60.0, "speed_mps": 6.0,
+                                         "duration_s": 20.0, "length_m": 200.0},
+                          "camera": {"rate_hz": 10.0, "width": 160, "height": 128}, "seed": 4}, ortho, d / "flight"))
+
+
+class _NoDampedTrials:
+    """A smoother result whose first iteration reports no damped trials: ``_optimise`` then caps the
+    continuation's search at ``lm_max_retries`` decades, the fixed cap that let the windows diverge."""
+
+    def __init__(self, result: Any) -> None:
+        self._result = result
+
+    def getIntermediateSteps(self) -> int:  # noqa: N802 - GTSAM's name
+        return 0
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._result, name)
+
+
+def _fly(path: Path, monkeypatch: pytest.MonkeyPatch, backend: dict[str, Any]) -> tuple[Any, dict[str, float]]:
+    from runtime.flight import Flight
+    from runtime.types import VioStatus
+    from runtime.vio.backend import Backend
+    from runtime.vio.conf import make_conf
+    from runtime.vio.metrics import drift
+    from runtime.vio.pipeline import VioEstimator, conf_for_flight, flight_events
+
+    bug = {"on": True}
+    update = Backend._update
+
+    def capped(self: Backend, *args: Any, **kwargs: Any) -> Any:
+        result = update(self, *args, **kwargs)
+        return _NoDampedTrials(result) if bug["on"] else result
+
+    reset = VioEstimator._reset
+
+    def reset_clears_the_bug(self: VioEstimator, *args: Any, **kwargs: Any) -> Any:
+        bug["on"] = False
+        return reset(self, *args, **kwargs)
+
+    monkeypatch.setattr(Backend, "_update", capped)
+    monkeypatch.setattr(VioEstimator, "_reset", reset_clears_the_bug)
+    fl = Flight.open(path)
+    conf = conf_for_flight(make_conf("default", {"use_range": True, "backend": backend}), fl)
+    vio = VioEstimator(fl.camera, conf)
+    gt = fl.groundtruth
+    assert gt is not None
+    est, truth = [], []
+    for kind, t, payload in flight_events(fl, use_range=True, use_baro=True):
+        e = vio.feed(kind, t, payload)
+        if e is not None and e.status in (VioStatus.TRACKING, VioStatus.DEGRADED):
+            est.append(e.T_odom_body[:3, 3])
+            truth.append(gt.p_enu[min(int(np.searchsorted(gt.t_ns, t)), len(gt.t_ns) - 1)])
+    rep = drift(np.array(est), np.array(truth))
+    return vio, {"drift_pct": rep.drift_pct, "scale_pct": rep.scale_err_pct}
+
+
+def test_without_the_check_the_capped_windows_diverge_silently(flight: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    vio, rep = _fly(flight, monkeypatch, {"max_window_residual_px": 0.0})
+    assert vio.stats.resets == 0, vio.stats.reasons
+    assert rep["drift_pct"] > 50.0 and rep["scale_pct"] > 100.0, rep  # measured 106 % and 955 %
+
+
+def test_a_window_that_contradicts_its_images_resets_and_the_track_recovers(
+        flight: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    vio, rep = _fly(flight, monkeypatch, {})
+    resets = [r for r in vio.stats.reasons if "reset" in r]
+    assert len(resets) == 1 and "inconsistent with its images" in resets[0], resets
+    # the reset at 8.0 s re-measures the velocity; what is left is the diverged stretch before it
+    assert rep["drift_pct"] < 15.0, rep  # measured 8.9 %
+    assert vio.backend.window_residual_px is not None and vio.backend.window_residual_px < 1.5
+
+
+def test_the_check_does_not_fire_on_the_healthy_flight(flight: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from runtime.flight import Flight
+    from runtime.vio.backend import Backend
+    from runtime.vio.conf import make_conf
+    from runtime.vio.pipeline import VioEstimator, conf_for_flight, flight_events
+
+    seen: list[float] = []
+    check = Backend._check_images
+
+    def record(self: Backend, est: Any) -> None:
+        check(self, est)
+        if self.window_residual_px is not None:
+            seen.append(self.window_residual_px)
+
+    monkeypatch.setattr(Backend, "_check_images", record)
+    fl = Flight.open(flight)
+    for mode in ({"use_range": True}, {"use_range": False, "use_baro": True}):
+        vio = VioEstimator(fl.camera, conf_for_flight(make_conf("default", mode), fl))
+        for kind, t, payload in flight_events(fl, use_range=mode["use_range"], use_baro=True):
+            vio.feed(kind, t, payload)
+        assert vio.stats.resets == 0, vio.stats.reasons
+    assert len(seen) > 40 and max(seen) < 2.0, (len(seen), max(seen))  # 4 px is the limit
