@@ -67,3 +67,46 @@ def test_one_model_per_process_and_threads() -> None:
         assert configure_threads(1) == 1 and torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(before)
+
+
+_FAULTS = """
+import resource, sys
+import numpy as np
+import torch
+import runtime.features.fast as fast
+from runtime.features import Backend, ExtractorConf, Facet, Precision, random_vit_extractor
+
+torch.set_num_threads(1)
+if sys.argv[1] == "plain":
+    fast._retained = False  # as if already tried and not in force: the allocator is left as it is
+conf = ExtractorConf(backend=Backend.DINO_V1, layer=9, facet=Facet.KEY, input_hw=(224, 298),
+                     precision=Precision.BF16)
+ex = random_vit_extractor(conf, "dino_vits8")
+img = np.random.default_rng(0).integers(0, 255, (224, 298, 3), dtype=np.uint8)
+for _ in range(3):
+    ex(img)
+r0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(5):
+    ex(img)
+print((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - r0) / 5)
+"""
+
+
+def test_extractors_keep_freed_activation_memory_mapped() -> None:
+    """The paper's ViT-S/8 setting, bf16: without ``retain_freed_memory`` glibc maps large activations fresh
+    from the kernel (a minor page fault per zero-filled 4 kB page) and returns them on free or trims them
+    off the heap; with it (every ViT extractor applies it) the frame reuses the process's pages."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+
+    def faults(mode: str) -> float:
+        out = subprocess.run([sys.executable, "-c", _FAULTS, mode], cwd=root, capture_output=True, text=True,
+                             check=True)
+        return float(out.stdout.split()[-1])
+
+    plain, retained = faults("plain"), faults("extractor")
+    assert plain > 1000, plain  # measured 4255-5091 faults per frame (one thread), 17-20 MB of fresh pages
+    assert retained < plain / 10, (plain, retained)  # measured 0-78

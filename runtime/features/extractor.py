@@ -134,6 +134,9 @@ class ViTExtractor:
         self.weights_sha256 = weights_sha256
         if conf.threads:
             torch.set_num_threads(conf.threads)
+        from runtime.features.fast import retain_freed_memory
+
+        retain_freed_memory()  # no fresh zeroed pages for every activation of every frame (see there)
         self._dtype = torch.bfloat16 if conf.precision is Precision.BF16 else torch.float32
         # Cast once; blocks past the layer are never run, so drop them to save memory and load time.
         self.model.blocks = self.model.blocks[: conf.layer + 1]
