@@ -361,6 +361,18 @@ def _print(rows: list[dict[str, Any]]) -> None:
           f"(load average now {load}: CPU time, but a loaded machine still slows it)")
 
 
+def _json_object(text: str) -> dict[str, Any]:
+    """``--conf``'s type: a JSON object (argparse names the option and this message on anything else)."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise argparse.ArgumentTypeError(f"not JSON ({exc.msg} at character {exc.pos}): {text!r}") from exc
+    if not isinstance(value, dict):
+        example = '{"backend": {"lag_s": 100}}'
+        raise argparse.ArgumentTypeError(f"expected a JSON object like '{example}', got {text!r}")
+    return value
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="2 patterns x clear x 1 seed, 40 s flights")
@@ -369,7 +381,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=None, help="synthetic flight length (s); 100 s ~ 1 km")
     ap.add_argument("--seeds", type=int, default=None)
     ap.add_argument("--preset", default="default")
-    ap.add_argument("--conf", type=json.loads, default={},
+    ap.add_argument("--conf", type=_json_object, default={},
                     help='VIO settings over the preset, as JSON: \'{"backend": {"lag_s": 100}}\'')
     ap.add_argument("--modes", nargs="+", choices=list(MODES), default=["range", "baro"],
                     help="altitude sensors used (see above)")
