@@ -71,9 +71,10 @@ def retain_freed_memory(max_block_bytes: int = 32 << 20) -> bool:
     Why: torch allocates every CPU activation with ``malloc`` and frees it after the next op. glibc maps
     blocks over its mmap threshold (128 kB at start, then the largest block freed so far) straight from the
     kernel and trims the heap's top when 128 kB or more of it is free, so one frame of the ViT-S/8 extractor
-    (224x298) took 1839 minor page faults, each a fresh zeroed page: 7.5 MB zero-filled by the kernel per
-    frame. With both thresholds raised the pages stay mapped and are reused: 21 faults per frame. The cost is
-    memory the process keeps at its peak instead of returning it, which is what a real-time loop wants."""
+    (224x298, bf16) took 1839 minor page faults on 2 threads (4255-5091 on one), each a fresh page the kernel
+    zero-fills: 7-20 MB per frame. With both thresholds raised the pages stay mapped and are reused: 0-78
+    faults per frame, +3.8 +- 1.3 % frame rate (10 alternating runs). The cost is memory the process keeps at
+    its peak instead of returning it, which is what a real-time loop wants."""
     global _retained
     if _retained is None:
         _retained = False

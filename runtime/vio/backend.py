@@ -578,7 +578,8 @@ class Backend:
         while a converged window keeps it near 0.15 (0.5 px). The residual is read as the one whose Huber loss is
         that mean (``r = sqrt(2 e)`` below the Huber corner ``k``, ``e / k + k / 2`` above), in pixels, so the
         threshold is on the scale of the landmark gate (``max_reproj_px``). A few keyframes in a row, because one
-        window can be briefly poor (a burst of mistracked points before the Huber loss and the gate drop them)."""
+        window can be briefly poor (a burst of mistracked points before the Huber loss and the gate drop them).
+        Cost: 2-4.5 ms per keyframe at 640x512 (~1700 factors in the window, one Python call each)."""
         bc = self.conf.backend
         if bc.max_window_residual_px <= 0:
             return
@@ -598,7 +599,7 @@ class Backend:
         self._inconsistent = self._inconsistent + 1 if self.window_residual_px > bc.max_window_residual_px else 0
         if self._inconsistent >= bc.inconsistent_keyframes:
             raise InconsistentStateError(f"window inconsistent with its images: typical reprojection residual "
-                               f"{self.window_residual_px:.1f} px at {self._inconsistent} keyframes in a row")
+                                         f"{self.window_residual_px:.1f} px at {self._inconsistent} keyframes in a row")
 
     def _covariance(self, est: gtsam.Values, k: int, pim: gtsam.PreintegratedCombinedMeasurements) -> F64:
         due = (self.kf_t[k] - self._cov_t_ns) * 1e-9 >= self.conf.backend.covariance_every_s
