@@ -100,10 +100,10 @@ def bench_extractor(threads: int, n: int) -> list[tuple[str, str, float, float, 
     return rows
 
 
-def profile_extractor(threads: int, n: int) -> list[tuple[str, float, float]]:
-    """Where a packed bf16 frame's time goes: (op class, ms per frame, share) from torch.profiler."""
+def _paper_extractor(threads: int) -> tuple[Callable[[np.ndarray], np.ndarray], np.ndarray]:
+    """The default (packed bf16) extractor at the paper's setting on ``threads`` threads, random weights,
+    warmed up (weights packed), and a random 224x298 frame for it."""
     import torch
-    from torch.profiler import ProfilerActivity, profile
 
     from runtime.features import Backend, ExtractorConf, Facet, Precision, random_vit_extractor
 
@@ -114,6 +114,14 @@ def profile_extractor(threads: int, n: int) -> list[tuple[str, float, float]]:
     img = (np.random.default_rng(0).random((224, 298, 3)) * 255).astype(np.uint8)
     for _ in range(3):
         ex(img)
+    return ex, img
+
+
+def profile_extractor(threads: int, n: int) -> list[tuple[str, float, float]]:
+    """Where a packed bf16 frame's time goes: (op class, ms per frame, share) from torch.profiler."""
+    from torch.profiler import ProfilerActivity, profile
+
+    ex, img = _paper_extractor(threads)
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         for _ in range(n):
             ex(img)
@@ -144,9 +152,8 @@ def bench_ceiling(threads: int, rounds: int, gap_s: float) -> Iterator[dict[str,
     Each round times, 15 times interleaved, one frame of the default (packed bf16) extractor on ``threads``
     threads, the host's bf16 matmuls (the model's own four linear shapes and a 2048^3 product, pre-packed,
     no epilogue, 3 calls each) and its exp and GELU on cache-resident buffers (20 calls back to back). From
-    the medians (the best matmul shape's)
-    it builds the "ideal" frame:
-    every matmul at that rate, every softmax exponential and GELU at theirs, and nothing else (no layer norm,
+    the medians (the best matmul shape's) it builds the "ideal" frame: every matmul at that rate, every
+    softmax exponential and GELU at theirs, and nothing else (no layer norm,
     no softmax sums, no data movement, no thread synchronisation). An implementation built from kernels no
     faster than these would not beat it, so ``ideal Hz`` bounds what better code could reach at that moment,
     and ``achieved / ideal`` says how close the code is. Medians of interleaved samples, because this host's
@@ -154,15 +161,9 @@ def bench_ceiling(threads: int, rounds: int, gap_s: float) -> Iterator[dict[str,
     import torch
     import torch.nn.functional as F  # noqa: N812 - the torch idiom
 
-    from runtime.features import Backend, ExtractorConf, Facet, Precision, random_vit_extractor
-
-    torch.set_num_threads(threads)
-    conf = ExtractorConf(backend=Backend.DINO_V1, layer=9, facet=Facet.KEY, input_hw=(224, 298),
-                         precision=Precision.BF16, threads=threads)
-    ex = random_vit_extractor(conf, "dino_vits8")
-    img = (np.random.default_rng(0).random((224, 298, 3)) * 255).astype(np.uint8)
+    ex, img = _paper_extractor(threads)
     tokens, dim, hidden, heads = 1 + 28 * 37, 384, 1536, 6  # ViT-S/8 at 224x298: CLS + 28 x 37 patches
-    flops, exps, gelus = _work(tokens, dim, hidden, heads, conf.layer)
+    flops, exps, gelus = _work(tokens, dim, hidden, heads, blocks=9)
     linear = torch.ops.mkldnn._linear_pointwise
     shapes = [(1040, 384, 1152), (1040, 384, 384), (1040, 384, 1536), (1040, 1536, 384), (2048, 2048, 2048)]
     mats = []
@@ -173,19 +174,16 @@ def bench_ceiling(threads: int, rounds: int, gap_s: float) -> Iterator[dict[str,
     scores = -torch.rand(256, 1088) * 20  # a softmax block's shifted scores: 1.1 MB, stays in cache
     expd = torch.empty_like(scores)
     pre = torch.randn(256, 1536).bfloat16()
+    # (job, calls): the small kernels back to back, so that the per-call time is theirs and not a cold start's
+    jobs: list[tuple[Callable[[], object], int]] = [
+        (lambda: ex(img), 1), (lambda: torch.exp(scores, out=expd), 20), (lambda: F.gelu(pre), 20)]
+    jobs += [(functools.partial(linear, a, w, b, "none", [], ""), 3) for a, w, b, _f in mats]
     with torch.inference_mode():
-        for _ in range(3):
-            ex(img)
         for r in range(rounds):
             if r:
                 time.sleep(gap_s)
-            samples: list[list[float]] = [[] for _ in range(len(mats) + 3)]
+            samples: list[list[float]] = [[] for _ in jobs]
             for _ in range(15):
-                # (job, calls): the small kernels back to back, so that the per-call time is theirs and not a
-                # cold start's
-                jobs: list[tuple[Callable[[], object], int]] = [
-                    (lambda: ex(img), 1), (lambda: torch.exp(scores, out=expd), 20), (lambda: F.gelu(pre), 20)]
-                jobs += [(functools.partial(linear, a, w, b, "none", [], ""), 3) for a, w, b, _f in mats]
                 for (job, calls), out in zip(jobs, samples, strict=True):
                     t = time.perf_counter()
                     for _ in range(calls):
