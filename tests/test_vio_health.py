@@ -46,7 +46,10 @@ class _NoDampedTrials:
         return getattr(self._result, name)
 
 
-def _fly(path: Path, monkeypatch: pytest.MonkeyPatch, backend: dict[str, Any]) -> tuple[Any, dict[str, float]]:
+def _fly(path: Path, monkeypatch: pytest.MonkeyPatch, backend: dict[str, Any], *, fault: bool = True,
+         use_range: bool = True) -> tuple[Any, dict[str, float]]:
+    """The flight through the VIO (barometer always fed; ``use_range``), with the capped-search ``fault`` until
+    the first reset; the estimator and its drift report."""
     from runtime.flight import Flight
     from runtime.types import VioStatus
     from runtime.vio.backend import Backend
@@ -54,28 +57,27 @@ def _fly(path: Path, monkeypatch: pytest.MonkeyPatch, backend: dict[str, Any]) -
     from runtime.vio.metrics import drift
     from runtime.vio.pipeline import VioEstimator, conf_for_flight, flight_events
 
-    bug = {"on": True}
-    update = Backend._update
+    if fault:
+        bug = {"on": True}
+        update, reset = Backend._update, VioEstimator._reset
 
-    def capped(self: Backend, *args: Any, **kwargs: Any) -> Any:
-        result = update(self, *args, **kwargs)
-        return _NoDampedTrials(result) if bug["on"] else result
+        def capped(self: Backend, *args: Any, **kwargs: Any) -> Any:
+            result = update(self, *args, **kwargs)
+            return _NoDampedTrials(result) if bug["on"] else result
 
-    reset = VioEstimator._reset
+        def reset_clears_the_bug(self: VioEstimator, *args: Any, **kwargs: Any) -> Any:
+            bug["on"] = False
+            return reset(self, *args, **kwargs)
 
-    def reset_clears_the_bug(self: VioEstimator, *args: Any, **kwargs: Any) -> Any:
-        bug["on"] = False
-        return reset(self, *args, **kwargs)
-
-    monkeypatch.setattr(Backend, "_update", capped)
-    monkeypatch.setattr(VioEstimator, "_reset", reset_clears_the_bug)
+        monkeypatch.setattr(Backend, "_update", capped)
+        monkeypatch.setattr(VioEstimator, "_reset", reset_clears_the_bug)
     fl = Flight.open(path)
-    conf = conf_for_flight(make_conf("default", {"use_range": True, "backend": backend}), fl)
+    conf = conf_for_flight(make_conf("default", {"use_range": use_range, "use_baro": True, "backend": backend}), fl)
     vio = VioEstimator(fl.camera, conf)
     gt = fl.groundtruth
     assert gt is not None
     est, truth = [], []
-    for kind, t, payload in flight_events(fl, use_range=True, use_baro=True):
+    for kind, t, payload in flight_events(fl, use_range=use_range, use_baro=True):
         e = vio.feed(kind, t, payload)
         if e is not None and e.status in (VioStatus.TRACKING, VioStatus.DEGRADED):
             est.append(e.T_odom_body[:3, 3])
@@ -101,10 +103,7 @@ def test_a_window_that_contradicts_its_images_resets_and_the_track_recovers(
 
 
 def test_the_check_does_not_fire_on_the_healthy_flight(flight: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from runtime.flight import Flight
     from runtime.vio.backend import Backend
-    from runtime.vio.conf import make_conf
-    from runtime.vio.pipeline import VioEstimator, conf_for_flight, flight_events
 
     seen: list[float] = []
     check = Backend._check_images
@@ -115,10 +114,7 @@ def test_the_check_does_not_fire_on_the_healthy_flight(flight: Path, monkeypatch
             seen.append(self.window_residual_px)
 
     monkeypatch.setattr(Backend, "_check_images", record)
-    fl = Flight.open(flight)
-    for mode in ({"use_range": True}, {"use_range": False, "use_baro": True}):
-        vio = VioEstimator(fl.camera, conf_for_flight(make_conf("default", mode), fl))
-        for kind, t, payload in flight_events(fl, use_range=mode["use_range"], use_baro=True):
-            vio.feed(kind, t, payload)
+    for use_range in (True, False):
+        vio, _ = _fly(flight, monkeypatch, {}, fault=False, use_range=use_range)
         assert vio.stats.resets == 0, vio.stats.reasons
     assert len(seen) > 40 and max(seen) < 2.0, (len(seen), max(seen))  # 4 px is the limit
