@@ -72,20 +72,49 @@ def test_gravity_constrained_alignment_recovers_yaw_on_collinear_track() -> None
     assert np.linalg.norm(al.apply(p_odom[-1]) - (R @ p_odom[-1, :2] + t_true)) < 10.0
 
 
+def _rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    return math.degrees(math.acos(np.clip((np.trace(Ra.T @ Rb) - 1.0) / 2.0, -1.0, 1.0)))
+
+
 def test_unconstrained_alignment_is_degenerate_on_collinear_track() -> None:
     rng = np.random.default_rng(3)
-    p_odom = _straight_track(20, 400.0)
+    n = 20
+    p_odom = _straight_track(n, 400.0)
     R_true = rot_z(math.radians(117.0))
     q3 = p_odom @ R_true.T + np.array([5.0e5, 4.2e6, 0.0])
-    q3_noisy = q3 + np.hstack([rng.normal(0, 5.0, (20, 2)), np.zeros((20, 1))])
-    R, t, S = align_rigid_3d(p_odom, q3_noisy)
-    # The cross-covariance of a line has rank one: the rotation about the line is not determined ...
-    assert S[1] / S[0] < 1e-2
-    # ... and noise chooses it: the aligned "up" axis leaves gravity by far more than the constrained error.
-    tilt = math.degrees(math.acos(np.clip((R @ np.array([0, 0, 1.0]))[2], -1, 1)))
-    assert tilt > 10.0
-    # With a gravity-aligned altitude the 3-D fit of a line still succeeds on the line itself
-    assert np.linalg.norm((R @ p_odom[-1] + t)[:2] - q3[-1, :2]) < 20.0
+    q3_noisy = q3 + np.hstack([rng.normal(0, 5.0, (n, 2)), np.zeros((n, 1))])
+    # A 1 mm vertical wiggle of the odometry (5000x below the map noise), orthogonal to the line's
+    # parameter so that it only touches the rotation about the line. Which rotation the SVD returns for
+    # the exact line is the LAPACK kernel's choice, so the test asserts what the perturbations do instead.
+    s = np.linspace(0.0, 1.0, n)
+    wiggle = np.where(np.arange(n) % 2 == 0, 1.0, -1.0)
+    A = np.stack([np.ones(n), s], axis=1)
+    wiggle -= A @ np.linalg.lstsq(A, wiggle, rcond=None)[0]
+    wiggle *= 1e-3 / np.abs(wiggle).max()
+    fits = []
+    for sign in (1.0, -1.0):
+        p = p_odom.copy()
+        p[:, 2] += sign * wiggle
+        R, t, S = align_rigid_3d(p, q3_noisy)
+        # The cross-covariance of a line has rank one: the degeneracy shows in the singular values ...
+        assert S[1] / S[0] < 1e-6
+        # ... and the fit of the line itself still succeeds,
+        assert np.linalg.norm((R @ p_odom[-1] + t)[:2] - q3[-1, :2]) < 20.0
+        fits.append(R)
+    # ... but the rotation about the line is not determined: mirrored millimetre wiggles turn the fit by
+    # far more than any noise could (the exact answer is half a turn), tilting "up" away from gravity.
+    assert _rotation_angle_deg(fits[0], fits[1]) > 90.0
+    tilts = [math.degrees(math.acos(np.clip((R @ np.array([0, 0, 1.0]))[2], -1, 1))) for R in fits]
+    assert max(tilts) > 10.0
+    # The gravity-constrained fit of the same data does not care about the wiggle.
+    yaws = []
+    for sign in (1.0, -1.0):
+        p = p_odom.copy()
+        p[:, 2] += sign * wiggle
+        al = align_window(p, q3_noisy[:, :2], np.repeat((25.0 * np.eye(2))[None], n, 0), STRIDE)
+        assert al is not None and al.trusted
+        yaws.append(al.yaw)
+    assert abs(math.remainder(yaws[0] - yaws[1], 2 * math.pi)) < 1e-9
 
 
 def test_alignment_rejects_outliers_and_flags_ambiguity() -> None:
