@@ -7,6 +7,7 @@ SHARED ?= ../shared
 # The locks pin every package (locks/compile.py says how they are made); pip itself is pinned here.
 LOCK := locks/dev.txt
 RUNTIME_LOCK := locks/runtime.txt
+COMPAT_LOCK := locks/compat.txt
 PIP_VERSION := 26.3.1
 
 .PHONY: setup test test-matrix demo bench lint lock clean
@@ -16,12 +17,13 @@ setup: $(STAMP)
 # torch comes first, alone: torch==2.13.0 is the CPU build on the build machines' disk, and resolving it
 # together with the rest could pick a CUDA build. The project itself goes in last, without dependencies,
 # so nothing but the lock decides what is installed.
-$(STAMP): $(LOCK) $(RUNTIME_LOCK) pyproject.toml
+$(STAMP): $(LOCK) $(RUNTIME_LOCK) $(COMPAT_LOCK) pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet "pip==$(PIP_VERSION)"
 	$(PY) -m pip install "$$(grep -m1 '^torch==' $(LOCK))"
 	$(PY) -m pip install -r $(LOCK)
 	$(PY) -m pip install --no-deps --no-build-isolation -e .
+	$(PY) -m pip install --quiet --no-deps --upgrade --target $(VENV)/compat/duckdb1 -r $(COMPAT_LOCK)
 	touch $(STAMP)
 
 test: $(STAMP)

@@ -372,7 +372,11 @@ class PackBuilder(_ArrayStore):
         self.manifest = manifest
         import duckdb
 
-        self._con = duckdb.connect(str(partial / fmt.TABLE_NAME), config={"threads": 1})
+        # The tile table is read on the board, often by an older duckdb: storage v1.0.0 is what every duckdb
+        # since 0.10 reads (2.x writes its own format by default, which 1.x refuses).
+        self._con = duckdb.connect(
+            str(partial / fmt.TABLE_NAME), config={"threads": 1, "storage_compatibility_version": "v1.0.0"}
+        )
 
     @classmethod
     def start(
@@ -416,7 +420,8 @@ class PackBuilder(_ArrayStore):
         )
         write_json_atomic(partial / fmt.MANIFEST_NAME, manifest)
         b = cls(final_path, partial, manifest)
-        cols = ", ".join(f"{k} {v}{' PRIMARY KEY' if k == 'id' else ' NOT NULL'}" for k, v in fmt.TILE_COLUMNS.items())
+        # No PRIMARY KEY (an index, see finish); ids are written 0..N-1 in order and the reader checks that.
+        cols = ", ".join(f"{k} {v} NOT NULL" for k, v in fmt.TILE_COLUMNS.items())
         b._con.execute(f"CREATE TABLE tiles ({cols})")
         b._con.execute(
             "CREATE TABLE progress (next_candidate INTEGER, skipped_invalid INTEGER, skipped_outside INTEGER)"
@@ -511,11 +516,11 @@ class PackBuilder(_ArrayStore):
         self.save_manifest()
 
     def finish(self, config: Any, summary: Mapping[str, Any], *, overwrite: bool) -> Path:
-        """Index the table, hash everything, mark complete and rename into place; returns the pack path."""
+        """Hash everything, mark complete and rename into place; returns the pack path."""
         shutil.rmtree(self.path / STAGING_DIR, ignore_errors=True)
         self._con.execute("DROP TABLE IF EXISTS progress")
-        self._con.execute("CREATE INDEX IF NOT EXISTS tiles_rc ON tiles(row, col)")
-        self._con.execute("CREATE INDEX IF NOT EXISTS tiles_en ON tiles(easting, northing)")
+        # No DuckDB index on the table (nor a primary key, which is one): the reader loads it whole, and
+        # duckdb 2.x serialises indexes in a form duckdb 1.x cannot read, even in v1.0.0 storage.
         self._con.execute("CHECKPOINT")
         self._con.close()
         table = load_tile_table(self.path / fmt.TABLE_NAME)

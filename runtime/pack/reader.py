@@ -12,7 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pyproj import CRS
 
-from runtime.errors import PackError, PackIncompleteError, PackIntegrityError, PackNotFoundError
+from runtime.errors import PackError, PackIncompleteError, PackIntegrityError, PackNotFoundError, PackVersionError
 from runtime.geo import from_lonlat, to_lonlat
 from runtime.pack import format as fmt
 from runtime.pack import hashing
@@ -113,6 +113,16 @@ class TileTable:
         }
 
 
+DUCKDB_STORAGE_V1 = 64  # storage format number of DuckDB's v1.0.0 storage, which packs are written in
+
+
+def duckdb_storage_version(db_path: Path) -> int:
+    """The storage format number in a DuckDB file's main header (64: v1.0.0 storage; later formats are larger)."""
+    with open(db_path, "rb") as fh:
+        head = fh.read(20)
+    return int.from_bytes(head[12:20], "little")
+
+
 def load_tile_table(db_path: Path) -> TileTable:
     import duckdb
 
@@ -129,6 +139,14 @@ def load_tile_table(db_path: Path) -> TileTable:
             "threads": 1, "autoinstall_known_extensions": False, "autoload_known_extensions": False})
     except duckdb.Error as exc:
         one_line = " ".join(str(exc).split())
+        storage = duckdb_storage_version(db_path)
+        if storage > DUCKDB_STORAGE_V1 and "version" in one_line.lower():
+            raise PackVersionError(
+                f"{db_path}: tile table is in DuckDB storage format {storage}, which the installed duckdb "
+                f"{duckdb.__version__} cannot read ({one_line[:160]})",
+                hint="upgrade duckdb on this machine (pip install -U duckdb), or rebuild the pack with a mapbuild "
+                f"that writes storage v1.0.0 (format {DUCKDB_STORAGE_V1}, read by duckdb 1.x and 2.x)",
+            ) from None
         raise PackIntegrityError(f"{db_path}: cannot open tile table ({one_line})", hint="rebuild the pack") from None
     try:
         cols = ", ".join(fmt.TILE_COLUMNS)
