@@ -22,6 +22,7 @@ import typer
 from runtime.cli_common import error_boundary
 from runtime.errors import ConfigError, FlightFormatError
 from runtime.eval.metrics import Evaluation, evaluate
+from runtime.extras import require
 from runtime.output import RUN_JSON, TRAJECTORY_CSV, read_trajectory
 
 
@@ -132,6 +133,8 @@ def command(
         raise ConfigError("OUT", f"{len(outs)} run folders given", hint="use --many to evaluate several runs")
     if many and flight is not None and len(outs) > 1:
         raise ConfigError("--flight", "with --many each run's flight comes from its run.json")
+    if plots or many:  # before any work: the plots need the `plot` extra
+        require("matplotlib", "plot", "foundloc eval's plots", hint="pass --no-plots (and no --many)")
     rows = [evaluate_run(o, flight, pack, plots) for o in outs]
     typer.echo(table(rows))
     if many:

@@ -5,14 +5,15 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from numpy.typing import NDArray
 
-matplotlib.use("Agg")
+from runtime.extras import require
+from runtime.types import FixStatus
+
+# matplotlib comes with the `plot` extra; a board without it runs `foundloc eval --no-plots`.
+require("matplotlib", "plot", "evaluation plots", hint="pass --no-plots").use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from numpy.typing import NDArray  # noqa: E402
-
-from runtime.types import FixStatus  # noqa: E402
 
 F64 = NDArray[np.float64]
 _STATUS_COLOURS = {FixStatus.DEAD_RECKONING: "tab:grey", FixStatus.ALIGNED: "tab:blue", FixStatus.LOST: "tab:red"}

@@ -22,6 +22,7 @@ import numpy as np
 
 from runtime.camera import PinholeRadTan
 from runtime.errors import ConfigError, FlightFormatError
+from runtime.extras import require
 from runtime.sources import decode
 from runtime.sources.base import (
     BaroSample,
@@ -101,6 +102,7 @@ class BagSource(SourceBase):
         time_source: TimeSource = TimeSource.HEADER,
         reorder_window_s: float = 0.5,
     ) -> None:
+        require("rosbags", "bags", "reading ROS bags")
         from rosbags.highlevel import AnyReader, AnyReaderError
         from rosbags.typesys import Stores, get_typestore
 

@@ -16,6 +16,7 @@ import numpy as np
 
 from runtime.camera import PinholeRadTan
 from runtime.errors import ConfigError
+from runtime.extras import require
 from runtime.sources.base import (
     BaroSample,
     CameraFrame,
@@ -54,6 +55,7 @@ _MSGTYPE = {
 
 class _Builder:
     def __init__(self, ros1: bool) -> None:
+        require("rosbags", "bags", "writing ROS bags")
         from rosbags.typesys import Stores, get_typestore
 
         self.ros1 = ros1
