@@ -38,6 +38,8 @@ def test_packed_facet_equals_the_plain_model(arch: object, facet: Facet) -> None
         # fp32: the same sums in another order (and LayerScale folded into the weights)
         torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4)
     model.set_stride(None)
+    if not packed_available(torch.bfloat16):  # bf16 packing needs AVX512-BF16 or AVX-NE-CONVERT
+        return
     m16 = model.to(torch.bfloat16)
     x16 = torch.randn(2, 3, 20, 28).to(torch.bfloat16)
     with torch.inference_mode():
@@ -67,7 +69,8 @@ def test_extractor_runs_packed_by_default_and_plain_on_request() -> None:
         packed = ViTExtractor(conf, random_vit(V1, seed=3), weights_sha256="x")
         plain = ViTExtractor(dataclasses.replace(conf, packed=False), random_vit(V1, seed=3), weights_sha256="x")
         a, b = packed(img), plain(img)  # one image: the FrameExtractor path
-        assert packed.packed and not plain.packed
+        # packed wherever this CPU packs the dtype (bf16 needs AVX512-BF16 or AVX-NE-CONVERT), else plain
+        assert packed.packed is packed_available(packed._dtype) and not plain.packed
         np.testing.assert_allclose(a, b, rtol=tol, atol=tol)
         two = packed.extract_batch([img, img[::-1].copy()])  # a batch: the allocating path, also packed
         np.testing.assert_allclose(two[0], a, rtol=tol, atol=tol)

@@ -69,44 +69,66 @@ def test_one_model_per_process_and_threads() -> None:
         torch.set_num_threads(before)
 
 
-_FAULTS = """
-import resource, sys
+_ALLOCATOR = """
+import ctypes, ctypes.util, json, sys
 import numpy as np
-import torch
+from runtime.features import Backend, ExtractorConf, Facet, random_vit_extractor
 import runtime.features.fast as fast
-from runtime.features import Backend, ExtractorConf, Facet, Precision, random_vit_extractor
 
-torch.set_num_threads(1)
-if sys.argv[1] == "plain":
-    fast._retained = False  # as if already tried and not in force: the allocator is left as it is
-conf = ExtractorConf(backend=Backend.DINO_V1, layer=9, facet=Facet.KEY, input_hw=(224, 298),
-                     precision=Precision.BF16)
-ex = random_vit_extractor(conf, "dino_vits8")
-img = np.random.default_rng(0).integers(0, 255, (224, 298, 3), dtype=np.uint8)
-for _ in range(3):
-    ex(img)
-r0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-for _ in range(5):
-    ex(img)
-print((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - r0) / 5)
+conf = ExtractorConf(backend=Backend.DINO_V1, layer=3, facet=Facet.KEY, input_hw=(64, 80))
+ex = random_vit_extractor(conf, "dino_vits16")  # every ViT extractor applies retain_freed_memory
+ex(np.zeros((64, 80, 3), np.uint8))
+libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+
+
+class MallInfo2(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_size_t) for n in
+                ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks",
+                 "keepcost")]
+
+
+libc.mallinfo2.restype = MallInfo2
+libc.malloc.restype, libc.malloc.argtypes = ctypes.c_void_p, [ctypes.c_size_t]
+libc.free.argtypes = [ctypes.c_void_p]
+
+
+def block(nbytes):  # (bytes newly mapped for the block, heap bytes given back to the kernel on free)
+    m0 = libc.mallinfo2()
+    ptr = libc.malloc(nbytes)
+    ctypes.memset(ptr, 1, nbytes)
+    m1 = libc.mallinfo2()
+    libc.free(ptr)
+    m2 = libc.mallinfo2()
+    return m1.hblkhd - m0.hblkhd, m1.arena - m2.arena
+
+
+print(json.dumps({"retained": fast._retained, "activation": block(16 << 20), "huge": block(96 << 20)}))
 """
 
 
 def test_extractors_keep_freed_activation_memory_mapped() -> None:
-    """The paper's ViT-S/8 setting, bf16: without ``retain_freed_memory`` glibc maps large activations fresh
-    from the kernel (a minor page fault per zero-filled 4 kB page) and returns them on free or trims them
-    off the heap; with it (every ViT extractor applies it) the frame reuses the process's pages."""
+    """The paper's ViT-S/8 frame frees and reallocates activations of several MB every op. Without
+    ``retain_freed_memory`` glibc maps such blocks fresh from the kernel (zero-filled pages, a fault each) and
+    returns them on free; with it (every ViT extractor applies it) blocks up to 32 MB come from the heap and
+    the heap is not trimmed, so the next frame reuses the same pages. Asserted on the allocator's own
+    accounting (mallinfo2), not on page-fault counts, which depend on the kernel and glibc build."""
+    import json
+    import platform
     import subprocess
     import sys
     from pathlib import Path
 
+    if platform.libc_ver()[0] != "glibc":
+        from runtime.features.fast import retain_freed_memory
+
+        assert retain_freed_memory() is False  # the allocator is left alone where it is not glibc
+        return
     root = Path(__file__).resolve().parents[1]
-
-    def faults(mode: str) -> float:
-        out = subprocess.run([sys.executable, "-c", _FAULTS, mode], cwd=root, capture_output=True, text=True,
-                             check=True)
-        return float(out.stdout.split()[-1])
-
-    plain, retained = faults("plain"), faults("extractor")
-    assert plain > 1000, plain  # measured 4255-5091 faults per frame (one thread), 17-20 MB of fresh pages
-    assert retained < plain / 10, (plain, retained)  # measured 0-78
+    out = subprocess.run([sys.executable, "-c", _ALLOCATOR], cwd=root, capture_output=True, text=True,
+                         check=True, timeout=300)
+    got = json.loads(out.stdout.split("\n")[-2])
+    assert got["retained"] is True
+    mapped, trimmed = got["activation"]
+    assert mapped == 0 and trimmed == 0, got  # a 16 MB activation: from the heap, and kept there when freed
+    mapped, _ = got["huge"]
+    assert mapped >= 96 << 20, got  # the measure can fail: a block over the 32 MB limit is still mapped apart

@@ -204,7 +204,7 @@ class ViTExtractor:
                     # A quantised copy (int8_extractor) has no plain Linear weights to pack.
                     linears = [m for m in self.model.modules() if "Linear" in type(m).__name__]
                     plain = all(type(m) is torch.nn.Linear for m in linears)
-                    if self.conf.packed and plain and packed_available():
+                    if self.conf.packed and plain and packed_available(self._dtype):
                         self._packed = PackedViT(self.model, self.conf.layer, self.conf.facet)
                     self._packed_tried = True
         return self._packed

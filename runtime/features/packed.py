@@ -45,14 +45,18 @@ _MIN_KEEP = 1e-3
 
 
 @functools.cache
-def packed_available() -> bool:
-    """Whether this torch has oneDNN's packed linear ops (and they run here): checked once per process."""
+def packed_available(dtype: torch.dtype = torch.float32) -> bool:
+    """Whether this torch has oneDNN's packed linear ops and they run here for weights of ``dtype``: checked
+    once per process and dtype. bf16 packing needs AVX512-BF16 or AVX-NE-CONVERT, which many x86-64 CPUs
+    (AVX2 only) lack; there the bf16 ViT runs unpacked."""
     try:
         if not torch.backends.mkldnn.is_available():
             return False
-        w = torch.ops.mkldnn._reorder_linear_weight(torch.ones(4, 8), 2)
-        y = torch.ops.mkldnn._linear_pointwise(torch.ones(2, 8), w, torch.zeros(4), "none", [], "")
-        return bool(torch.allclose(y, torch.full((2, 4), 8.0)))
+        w = torch.ops.mkldnn._reorder_linear_weight(torch.ones(4, 8, dtype=dtype), 2)
+        y = torch.ops.mkldnn._linear_pointwise(
+            torch.ones(2, 8, dtype=dtype), w, torch.zeros(4, dtype=dtype), "none", [], ""
+        )
+        return bool(torch.allclose(y.float(), torch.full((2, 4), 8.0)))
     except (AttributeError, RuntimeError) as exc:  # ops missing from the build, or no oneDNN kernel here
         log.info("oneDNN packed linear ops unavailable (%s); the ViT runs unpacked", exc)
         return False
