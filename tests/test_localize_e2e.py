@@ -13,6 +13,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -189,6 +190,21 @@ def test_run_sends_positions_over_mavlink(world: dict[str, Path], full_run: Path
     from runtime.sources import mavlink_link
 
     conn = mavlink_link.mavutil().mavlink_connection("udpin:127.0.0.1:0")
+    msgs: list = []
+    last = [time.monotonic()]
+    stop = threading.Event()
+
+    def receive() -> None:
+        # Read while the run sends, as an autopilot does: read only afterwards, the messages would have to
+        # wait in the socket's receive buffer, whose size is the machine's setting (and drops the rest).
+        while not stop.is_set():
+            m = conn.recv_match(blocking=True, timeout=0.2)
+            if m is not None:
+                msgs.append(m)
+                last[0] = time.monotonic()
+
+    reader = threading.Thread(target=receive, daemon=True)
+    reader.start()
     try:
         url = f"udpout:127.0.0.1:{conn.port.getsockname()[1]}"
         out = world["dir"] / "mav"
@@ -196,14 +212,11 @@ def test_run_sends_positions_over_mavlink(world: dict[str, Path], full_run: Path
                                        "--out", str(out), "--retrievals", str(full_run / "retrievals.csv"),
                                        "--odometry", str(full_run / "odometry.npz"), "--mavlink", url, "--quiet"])
         assert res.exit_code == 0, res.output
-        msgs = []
-        deadline = time.monotonic() + 5
-        while time.monotonic() < deadline:
-            m = conn.recv_match(blocking=True, timeout=0.2)
-            if m is None and msgs:
-                break
-            if m is not None:
-                msgs.append(m)
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() - last[0] < 1.0 and time.monotonic() < deadline:  # until the link is quiet
+            time.sleep(0.05)
+        stop.set()
+        reader.join(timeout=5.0)
         gps = [m for m in msgs if m.get_type() == "GPS_INPUT"]
         # 5 Hz over a 60 s flight (plus immediate fix changes): the fixes carry the trajectory's positions
         assert 250 <= len(gps) <= 400
@@ -215,4 +228,6 @@ def test_run_sends_positions_over_mavlink(world: dict[str, Path], full_run: Path
                            (tr.lon - m.lon * 1e-7) * 111_320.0 * np.cos(np.radians(tr.lat)))
             assert d_m.min() < 0.05
     finally:
+        stop.set()
+        reader.join(timeout=5.0)
         conn.close()

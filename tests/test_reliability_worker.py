@@ -48,9 +48,12 @@ def test_dead_worker_thread_is_restarted() -> None:
         return x
 
     w: QueryWorker[int, int] = QueryWorker(fn, 4, blocking=False)
+    first = w._cur
+    assert first is not None
     w.submit(0)
     w.submit(1)
-    time.sleep(0.3)
+    first.thread.join(timeout=20.0)  # the thread has died in query 1 (however slow this machine is)
+    assert not first.thread.is_alive()
     for i in range(2, 5):
         w.submit(i)
     got = wait_results(w, 4)
@@ -60,16 +63,18 @@ def test_dead_worker_thread_is_restarted() -> None:
 
 
 def test_stalled_worker_is_replaced_and_drain_does_not_hang() -> None:
-    release = threading.Event()
+    release, started = threading.Event(), threading.Event()
 
     def fn(x: int) -> int:
         if x == 0:
+            started.set()
             release.wait(30.0)  # stalls far beyond stall_s
         return x
 
     w: QueryWorker[int, int] = QueryWorker(fn, 2, blocking=True, stall_s=0.3)
     w.submit(0)
-    time.sleep(0.5)
+    assert started.wait(20.0)
+    time.sleep(0.5)  # query 0 has now run for longer than stall_s, whatever the load
     for i in range(1, 4):
         w.submit(i)  # blocking mode must not wait forever on the stalled thread
     t = time.perf_counter()

@@ -27,7 +27,7 @@ from runtime.sources import (
 )
 from runtime.sources.live import ClockSync, LiveConf, LiveSource, attitude_to_R_enu_flu
 
-W, H, FPS, N_FRAMES = 160, 96, 10.0, 8
+W, H, FPS, N_FRAMES = 160, 96, 5.0, 8  # 1.6 s of video: the live window the streams share
 
 
 def _free_udp_port() -> int:
@@ -50,8 +50,10 @@ def video(tmp_path_factory: pytest.TempPathFactory, shared_data: Path) -> tuple[
 
 
 class FakeAutopilot(threading.Thread):
-    """Sends HEARTBEAT, HIGHRES_IMU at 200 Hz, ATTITUDE at 50 Hz and a downward DISTANCE_SENSOR; records
-    the commands it receives."""
+    """Sends HEARTBEAT (10 Hz, so the source hears one early in its short window), HIGHRES_IMU at 200 Hz,
+    ATTITUDE at 50 Hz and a downward DISTANCE_SENSOR; records the commands it receives. Started before the
+    source listens (what it sends until then is lost, as from a real autopilot), so no assertion depends on
+    how soon a thread gets the CPU."""
 
     ROLL, PITCH, YAW = 0.1, 0.05, math.radians(30.0)
     ACC_FRD = (0.3, -0.2, -9.7)
@@ -70,7 +72,7 @@ class FakeAutopilot(threading.Thread):
         mav = self.conn.mav
         while not self.stop.is_set():
             boot_us = int((time.monotonic() - self.boot) * 1e6)
-            if i % 200 == 0:
+            if i % 20 == 0:
                 mav.heartbeat_send(2, 3, 0, 0, 4)  # quadrotor, ArduPilot
             mav.highres_imu_send(boot_us, *self.ACC_FRD, *self.GYR_FRD, 0, 0, 0, 1013.0, 0, 0, 20.0, 0x3F)
             if i % 4 == 0:
@@ -94,13 +96,17 @@ def test_live_camera_and_mavlink(video: tuple[Path, list[np.ndarray]]) -> None:
     port = _free_udp_port()
     cam = PinholeRadTan.from_hfov(W, H, 80.0, rate_hz=FPS)
     ap = FakeAutopilot(port)
-    src = open_source(camera_device=str(path), mavlink=f"udpin:127.0.0.1:{port}", camera=cam)
-    assert isinstance(src, LiveSource) and src.live
     ap.start()
+    src = open_source(camera_device=str(path), mavlink=f"udpin:127.0.0.1:{port}", camera=cam)
     try:
+        assert isinstance(src, LiveSource) and src.live
         samples = list(src)  # ends when the video file does
     finally:
         src.close()
+        # the rate request answers a heartbeat: wait until the autopilot has read it, not for a fixed time
+        deadline = time.monotonic() + 10.0
+        while not any(c.command == 511 for c in ap.commands) and time.monotonic() < deadline:
+            time.sleep(0.02)
         ap.close()
     t = [s.t_ns for s in samples]
     assert t == sorted(t)
@@ -178,8 +184,8 @@ def test_record_live_source_to_flight(video: tuple[Path, list[np.ndarray]], tmp_
     path, _ = video
     port = _free_udp_port()
     ap = FakeAutopilot(port)
-    src = LiveSource(str(path), f"udpin:127.0.0.1:{port}", PinholeRadTan.from_hfov(W, H, 80.0, rate_hz=FPS))
     ap.start()
+    src = LiveSource(str(path), f"udpin:127.0.0.1:{port}", PinholeRadTan.from_hfov(W, H, 80.0, rate_hz=FPS))
     try:
         res = write_flight(src, tmp_path / "rec", source_name="live")
     finally:

@@ -59,8 +59,10 @@ def test_continuation_caps_the_damped_search(pix4d_ortho, monkeypatch):
     assert isinstance(vio.backend.smoother, Recording) and vio.stats.resets == 0
     p = vio.backend.smoother.params()
     n_max, ub, lam0 = conf.backend.max_iterations, p.getlambdaUpperBound(), p.getlambdaInitial()
-    assert p.getMaxIterations() == n_max and ub == 1e5 and p.getErrorTol() == 0.0  # restored (GTSAM's defaults)
-    optimising = [(n, u) for n, u, tol in calls if tol == 0.0]
+    # restored to what the backend set up (GTSAM's defaults for these two, whatever the GTSAM version)
+    lm = gtsam.LevenbergMarquardtParams()
+    assert p.getMaxIterations() == n_max and ub == lm.getlambdaUpperBound() and p.getErrorTol() == lm.getErrorTol()
+    optimising = [(n, u) for n, u, tol in calls if tol == lm.getErrorTol()]
     continuations = [u for n, u in optimising if n == n_max - 1]
     assert continuations, "no keyframe needed a continuation: the test shows nothing"
     assert all(u == pytest.approx(lam0 * 100.0) for u in continuations)

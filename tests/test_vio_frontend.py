@@ -1,4 +1,4 @@
-"""Frontend: track accuracy on frames rendered from a real orthophoto with known motion; RANSAC choice."""
+"""Frontend: track accuracy on frames rendered from a real orthophoto with known motion; outlier rejection."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from vio_helpers import camera, load_texture
 
-from runtime.vio.conf import FrontendConf, RansacModel
+from runtime.vio.conf import FrontendConf
 from runtime.vio.frontend import Frontend
 from runtime.vio.synthetic import GroundRenderer, Pattern, make_trajectory
 
@@ -81,34 +81,30 @@ class _Spin:
         return make_T(rot_z(self.rate * t), [0.0, 0.0, 50.0])
 
 
-def test_ransac_model_choice(texture):
-    """The measurement behind the default: ground-plane homography vs essential matrix between frames."""
+def test_default_ransac_rejects_outliers_between_frames(texture):
+    """The default RANSAC model (a ground-plane homography) on true correspondences between consecutive
+    frames with 20 % planted outliers: it drops the outliers and keeps the inliers. (Which model is better is
+    a measurement, not a property: it belongs to benchmarks, not to this test.)"""
     tex, gsd = texture
     cam = camera()
     rend = GroundRenderer(tex, gsd, cam)
     traj = make_trajectory(Pattern.FIGURE8, duration_s=20, altitude=60)
     rng = np.random.default_rng(0)
-    result = {}
-    for model in RansacModel:
-        fe = Frontend(cam, FrontendConf(ransac=model))
-        caught = missed = dropped = kept = 0
-        for t in np.arange(5, 15, 1.0):
-            T0, T1 = traj.pose(t), traj.pose(t + 1 / 24)
-            uv0 = rng.uniform([20, 20], [620, 490], (200, 2))
-            uv1 = _project(cam, T1, rend.ground_point(T0, uv0)) + rng.normal(0, 0.3, (200, 2))
-            out = rng.random(200) < 0.2
-            ang = rng.uniform(0, 2 * np.pi, 200)
-            uv1[out] += (rng.uniform(2, 30, 200)[:, None] * np.stack([np.cos(ang), np.sin(ang)], 1))[out]
-            inl = fe._ransac(uv0, uv1)
-            caught += int((~inl & out).sum())
-            missed += int((inl & out).sum())
-            dropped += int((~inl & ~out).sum())
-            kept += int((inl & ~out).sum())
-        result[model] = (caught / (caught + missed), kept / (kept + dropped))
-    h_recall, h_keep = result[RansacModel.HOMOGRAPHY]
-    e_recall, _ = result[RansacModel.ESSENTIAL]
-    assert h_recall > 0.98 and h_keep > 0.98
-    assert e_recall < h_recall - 0.1
+    fe = Frontend(cam, FrontendConf())
+    caught = missed = dropped = kept = 0
+    for t in np.arange(5, 15, 1.0):
+        T0, T1 = traj.pose(t), traj.pose(t + 1 / 24)
+        uv0 = rng.uniform([20, 20], [620, 490], (200, 2))
+        uv1 = _project(cam, T1, rend.ground_point(T0, uv0)) + rng.normal(0, 0.3, (200, 2))
+        out = rng.random(200) < 0.2
+        ang = rng.uniform(0, 2 * np.pi, 200)
+        uv1[out] += (rng.uniform(2, 30, 200)[:, None] * np.stack([np.cos(ang), np.sin(ang)], 1))[out]
+        inl = fe._ransac(uv0, uv1)
+        caught += int((~inl & out).sum())
+        missed += int((inl & out).sum())
+        dropped += int((~inl & ~out).sum())
+        kept += int((inl & ~out).sum())
+    assert caught / (caught + missed) > 0.98 and kept / (kept + dropped) > 0.98, (caught, missed, dropped, kept)
 
 
 def test_textureless_frame_is_reported():
