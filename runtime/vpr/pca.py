@@ -7,8 +7,9 @@ so inner product stays cosine similarity.
 A singular vector is defined up to its sign, and LAPACK's choice follows the arithmetic path (BLAS kernel,
 ``OPENBLAS_CORETYPE``, the order of the tiles): each axis is oriented so that its largest-magnitude entry is
 positive (scikit-learn's ``svd_flip`` rule on the components). Fit and projection work in float64 and
-round once to float32, which absorbs the kernels' last-bit differences, so the same map gives the same
-descriptors, PCA hash and pack id on every machine.
+round once to float32, which absorbs the kernels' last-bit differences (bar the rare value that lies
+within them of a float32 rounding boundary), so the same map gives the same descriptors, PCA hash and pack
+id on every machine.
 """
 
 from __future__ import annotations
