@@ -90,7 +90,7 @@ def evaluate(
         "Top-3@5": top,
         "median_top1_dist_m": float(np.median(d1)),
         "latency_s": {
-            "mean": float(np.mean([p["seconds"] for p in per])),
+            "mean": float(np.mean(np.asarray([p["seconds"] for p in per], np.float64))),
             "max": float(np.max([p["seconds"] for p in per])),
         },
         "queries": per,
