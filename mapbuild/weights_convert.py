@@ -21,6 +21,7 @@ import hashlib
 import json
 import math
 import re
+import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,9 +29,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from runtime.errors import WeightsError
+from runtime.errors import ConfigError, WeightsError
+from runtime.features import weights as wreg
 from runtime.features.vit import KNOWN_ARCHS, VisionTransformer, ViTArch, infer_arch, load_state_dict
-from runtime.features.weights import sha256_file
+from runtime.features.weights import WeightsEntry, sha256_file
 
 
 class SourceFormat(enum.Enum):
@@ -55,6 +57,7 @@ class Converted:
     source_format: SourceFormat
     layout: Layout
     source_sha256: str
+    arch: ViTArch
     prefix: str  # the backbone's prefix in the source ('' for a bare backbone)
     filled: tuple[str, ...] = ()  # hub tensors the source does not store, set to their initial value
     ignored: tuple[str, ...] = field(default=())  # source tensors outside the backbone (a head)
@@ -70,6 +73,7 @@ class Converted:
             "source_format": self.source_format.value,
             "source_layout": self.layout.value,
             "source_prefix": self.prefix,
+            "arch": next((k for k, a in KNOWN_ARCHS.items() if a == self.arch), None),
             "tensors_sha256": self.tensors_sha256,
             "filled": list(self.filled),
             "ignored_tensors": len(self.ignored),
@@ -96,7 +100,8 @@ def read_source(path: Path) -> tuple[SourceFormat, dict[str, torch.Tensor]]:
         return SourceFormat.ONNX, onnx_candidates(path)
     if path.suffix not in (".safetensors", ".pth", ".pt", ".bin"):
         raise WeightsError(
-            f"{path}: unknown checkpoint type {path.suffix!r}", hint="give a .safetensors, .pth, .pt, .bin or .onnx file"
+            f"{path}: unknown checkpoint type {path.suffix!r}",
+            hint="give a .safetensors, .pth, .pt, .bin or .onnx file",
         )
     try:
         if path.suffix == ".safetensors":
@@ -142,7 +147,9 @@ def onnx_candidates(path: Path) -> dict[str, torch.Tensor]:
         import onnx
         from onnx import numpy_helper
     except ImportError:  # pragma: no cover - onnx is in the mapbuild extra
-        raise WeightsError("reading .onnx checkpoints needs the `onnx` package", hint="pip install 'foundloc[mapbuild]'")
+        raise WeightsError(
+            "reading .onnx checkpoints needs the `onnx` package", hint="pip install 'foundloc[mapbuild]'"
+        ) from None
     try:
         model = onnx.load(str(path))
     except Exception as exc:  # noqa: BLE001 - a corrupt file is the user's to fix
@@ -389,7 +396,7 @@ def convert(path: Path, *, arch: ViTArch | str | None = None) -> Converted:
     if missing or wrong or extra:
         _fail(path, model.arch, layout, missing, wrong, extra)
     load_state_dict(model, out, source=path)  # the same strict check the runtime does
-    return Converted(out, path, fmt, layout, sha256_file(path), prefix, tuple(filled), tuple(ignored))
+    return Converted(out, path, fmt, layout, sha256_file(path), model.arch, prefix, tuple(filled), tuple(ignored))
 
 
 def _lookup(src: Mapping[str, torch.Tensor], name: str) -> torch.Tensor | None:
@@ -430,6 +437,48 @@ def write_safetensors(conv: Converted, dst: Path) -> None:
     """Write the hub-layout tensors with their provenance in the safetensors metadata."""
     from safetensors.torch import save_file
 
-    meta = {k: json.dumps(v) if not isinstance(v, str) else v for k, v in conv.provenance().items()}
-    save_file(conv.tensors, str(dst), metadata=meta)
+    # One metadata key (safetensors writes several in hash order) holding only what the source determines,
+    # so converting the same file again gives the same bytes, hence the same sha256 in every pack.
+    prov = {k: v for k, v in conv.provenance().items() if k != "arch"}
+    save_file(conv.tensors, str(dst), metadata={"foundloc.source": json.dumps(prov, sort_keys=True)})
+    dst.chmod(0o644)
 
+
+def add_checkpoint(
+    name: str,
+    src: Path,
+    *,
+    root: Path | None = None,
+    link: bool = False,
+    arch: str | None = None,
+    overwrite: bool = False,
+) -> WeightsEntry:
+    """Register ``src`` under ``name``: an official hub checkpoint as it is, anything else converted.
+
+    The hub file is kept byte for byte (its sha256 is what packs built from it record); a converted one is
+    written as ``NAME.safetensors`` in the registry, with the source's sha256 and the converted tensors'
+    sha256 recorded beside it.
+    """
+    src = Path(src)
+    if not overwrite and any(e.name == name for e in wreg.list_weights(root)):
+        raise WeightsError(f"weights {name!r} are already registered", hint="pass --overwrite to replace them")
+    conv = convert(src, arch=arch)
+    known = next((k for k, a in KNOWN_ARCHS.items() if a == conv.arch), None)
+    as_is = conv.source_format is SourceFormat.STATE_DICT and conv.layout is Layout.HUB and not conv.prefix
+    if as_is:
+        prov = conv.provenance()
+        return wreg.add_weights(name, src, root=root, link=link, arch=arch or known, overwrite=overwrite, source=prov)
+    if link:
+        raise ConfigError(
+            "--link",
+            f"{src.name} is converted ({conv.layout.value} {conv.source_format.value}), so it cannot be linked",
+            hint="drop --link; the converted copy is written to the weights directory",
+        )
+    root = root or wreg.weights_dir()
+    root.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=root, prefix=".convert-") as tmp:
+        dst = Path(tmp) / f"{name}.safetensors"
+        write_safetensors(conv, dst)
+        return wreg.add_weights(
+            name, dst, root=root, arch=arch or known, overwrite=overwrite, source=conv.provenance(), move=True
+        )

@@ -1,5 +1,8 @@
 """``mapbuild weights add NAME PATH`` / ``mapbuild weights list``: the local checkpoint directory
-(``$FOUNDLOC_WEIGHTS``, default ``~/.cache/foundloc/weights``; see :mod:`runtime.features.weights`)."""
+(``$FOUNDLOC_WEIGHTS``, default ``~/.cache/foundloc/weights``; see :mod:`runtime.features.weights`).
+
+``add`` takes the official hub checkpoints as they are and converts Hugging Face checkpoints and ONNX
+graphs holding a DINO / DINOv2 backbone to the hub layout (:mod:`mapbuild.weights_convert`)."""
 
 from __future__ import annotations
 
@@ -22,16 +25,32 @@ DirOpt = Annotated[
 @app.command("add")
 @error_boundary
 def add(
-    name: Annotated[str, typer.Argument(help="Name to register, e.g. dino_vits8 (what presets refer to).")],
-    path: Annotated[Path, typer.Argument(help="Checkpoint (.pth via torch.load(weights_only=True), or .safetensors).")],
-    arch: Annotated[str | None, typer.Option("--arch", help="Expected architecture, e.g. dino_vits8.")] = None,
-    link: Annotated[bool, typer.Option("--link", help="Symlink instead of copying.")] = False,
+    name: Annotated[str, typer.Argument(help="Name to register, e.g. dinov2_vits14 (what presets refer to).")],
+    path: Annotated[
+        Path,
+        typer.Argument(
+            help="Checkpoint: official hub .pth, Hugging Face .safetensors/.bin/.pth (DINOv2 or DINO ViT), "
+            "or an .onnx graph containing such a backbone. Read without unpickling code."
+        ),
+    ],
+    arch: Annotated[str | None, typer.Option("--arch", help="Expected architecture, e.g. dinov2_vits14.")] = None,
+    link: Annotated[bool, typer.Option("--link", help="Symlink instead of copying (hub checkpoints only).")] = False,
     root: DirOpt = None,
     overwrite: OverwriteOpt = False,
 ) -> None:
-    """Check that PATH loads strictly as a DINO/DINOv2 ViT, copy it in and record its sha256."""
-    e = wreg.add_weights(name, path, root=root, link=link, arch=arch, overwrite=overwrite)
+    """Check that PATH holds a complete DINO/DINOv2 ViT, register it (converted to the hub layout when it is
+    not in it) and record the sha256 of the source and of the registered file."""
+    from mapbuild.weights_convert import add_checkpoint
+
+    e = add_checkpoint(name, path, root=root, link=link, arch=arch, overwrite=overwrite)
     typer.echo(f"{e.name}\t{e.sha256}\t{e.bytes}\t{e.path}")
+    if e.source.get("source_sha256") != e.sha256:
+        filled = ", ".join(map(str, e.source.get("filled") or [])) or "none"  # type: ignore[call-overload]
+        typer.echo(
+            f"converted from {path.name} ({e.source.get('source_layout')} {e.source.get('source_format')}, "
+            f"sha256 {e.source.get('source_sha256')}); filled: {filled}",
+            err=True,
+        )
 
 
 @app.command("list")

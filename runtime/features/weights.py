@@ -1,8 +1,13 @@
 """A local directory of model checkpoints, each recorded with its sha256 (nothing is ever downloaded).
 
 Layout: ``$FOUNDLOC_WEIGHTS`` (default ``~/.cache/foundloc/weights``) holds the checkpoint files and
-``registry.json`` mapping a name to ``{file, sha256, bytes, arch}``. The sha256 is the checkpoint's
+``registry.json`` mapping a name to ``{file, sha256, bytes, arch, source}``. The sha256 is the checkpoint's
 identity in a map pack's manifest, so a pack built with one checkpoint refuses queries from another.
+
+Registered files are always in the official hub layout (what :func:`runtime.features.vit.load_vit` reads);
+``source`` records what the user gave when it was converted from another layout (``mapbuild weights add``
+converts Hugging Face and ONNX checkpoints, :mod:`mapbuild.weights_convert`): that file's name, sha256,
+format and the sha256 of the converted tensors.
 """
 
 from __future__ import annotations
@@ -11,7 +16,8 @@ import hashlib
 import json
 import os
 import shutil
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from runtime.errors import WeightsError
@@ -36,6 +42,7 @@ class WeightsEntry:
     sha256: str
     bytes: int
     arch: str | None
+    source: Mapping[str, object] = field(default_factory=dict)  # provenance of a converted checkpoint
 
 
 def _registry_path(root: Path) -> Path:
@@ -64,6 +71,7 @@ def list_weights(root: Path | None = None) -> list[WeightsEntry]:
                 str(e["sha256"]),
                 int(e["bytes"]),  # type: ignore[call-overload]
                 None if e.get("arch") is None else str(e.get("arch")),
+                dict(e.get("source") or {}),  # type: ignore[call-overload]
             )
         )
     return out
@@ -77,8 +85,14 @@ def add_weights(
     link: bool = False,
     arch: str | None = None,
     overwrite: bool = False,
+    source: Mapping[str, object] | None = None,
+    move: bool = False,
 ) -> WeightsEntry:
-    """Check that ``src`` loads strictly as a DINO ViT, copy (or link) it in and record its sha256."""
+    """Check that ``src`` loads strictly as a DINO ViT, copy (or link, or ``move``) it in and record its sha256.
+
+    ``source`` is stored beside it (the provenance of a converted checkpoint); ``move`` renames ``src``
+    (a converted file written next to the registry) instead of copying it.
+    """
     from runtime.features.vit import load_vit
 
     root = root or weights_dir()
@@ -95,16 +109,22 @@ def add_weights(
         if dst.exists() or dst.is_symlink():
             dst.unlink()
         dst.symlink_to(src.resolve())
+    elif move:
+        src.replace(dst)
     elif src.resolve() != dst.resolve():
         tmp = dst.with_suffix(dst.suffix + ".part")
         shutil.copyfile(src, tmp)
         tmp.replace(dst)
+    old = reg.get(name)
+    if old is not None and old.get("file") != dst.name and (root / str(old["file"])).is_file():
+        (root / str(old["file"])).unlink()  # replaced by a file of another type
     sha = sha256_file(dst)
-    reg[name] = {"file": dst.name, "sha256": sha, "bytes": dst.stat().st_size, "arch": arch}
+    prov = dict(source or {})
+    reg[name] = {"file": dst.name, "sha256": sha, "bytes": dst.stat().st_size, "arch": arch, "source": prov}
     tmp_reg = _registry_path(root).with_suffix(".json.part")
     tmp_reg.write_text(json.dumps(reg, indent=2, sort_keys=True))
     tmp_reg.replace(_registry_path(root))
-    return WeightsEntry(name, dst, sha, dst.stat().st_size, arch)
+    return WeightsEntry(name, dst, sha, dst.stat().st_size, arch, prov)
 
 
 def resolve_weights(name_or_path: str, *, root: Path | None = None) -> tuple[Path, str]:
