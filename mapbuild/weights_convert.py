@@ -137,11 +137,14 @@ def _flatten(obj: object, path: Path) -> dict[str, torch.Tensor]:
 def onnx_candidates(path: Path) -> dict[str, torch.Tensor]:
     """Float tensors of an ONNX graph keyed by the parameter name they had before export.
 
-    A named initializer keeps its name. An anonymous one (``onnx::MatMul_1966``) is named after the scope of
+    A named initializer keeps its name. An anonymous one (``onnx::MatMul_1966``, what the TorchScript
+    exporter leaves of a constant-folded ``nn.Linear`` weight) takes the name of its layer's bias (the
+    named initializer added to its output: ``...query.bias`` -> ``...query.weight``), or else the scope of
     the node consuming it (``/backbone/encoder/layer.0/attention/attention/key/MatMul`` ->
-    ``backbone.encoder.layer.0.attention.attention.key.weight``); a MatMul (and a Gemm without ``transB``)
-    holds the transpose of the ``nn.Linear`` weight. Constant-folded pieces of the position embedding are
-    kept under ``<scope>#piece<N>`` for :func:`_join_pos_embed`.
+    ``backbone.encoder.layer.0.attention.attention.key.weight``; scopes name only the modules whose forward
+    ran, so the bias is the surer guide). A MatMul (and a Gemm without ``transB``) holds the transpose of
+    the ``nn.Linear`` weight. Other anonymous tensors are kept as ``<scope>#piece<N>`` for
+    :func:`_join_pos_embed` (an exporter folds the position embedding into CLS and patch parts).
     """
     try:
         import onnx
@@ -154,32 +157,39 @@ def onnx_candidates(path: Path) -> dict[str, torch.Tensor]:
         model = onnx.load(str(path))
     except Exception as exc:  # noqa: BLE001 - a corrupt file is the user's to fix
         raise WeightsError(f"{path}: not a readable ONNX model ({type(exc).__name__}: {str(exc)[:200]})") from None
-    inits = {i.name: i for i in model.graph.initializer}
-    arrays: dict[str, np.ndarray] = {}
+    graph = model.graph
+    inits = {i.name: i for i in graph.initializer}
+    consumers: dict[str, list[object]] = {}
+    for node in graph.node:
+        for name in node.input:
+            consumers.setdefault(name, []).append(node)
 
-    def arr(name: str) -> np.ndarray:
-        if name not in arrays:
-            arrays[name] = numpy_helper.to_array(inits[name])
-        return arrays[name]
+    def named_bias(node: object) -> str | None:
+        op, ins = getattr(node, "op_type", ""), list(getattr(node, "input", []))
+        cands = ins[2:3] if op in ("Gemm", "Conv") else []
+        if op == "MatMul":
+            for c in consumers.get(getattr(node, "output", [""])[0], []):
+                if getattr(c, "op_type", "") == "Add":
+                    cands += list(getattr(c, "input", []))
+        hits = [n for n in cands if n in inits and not _anonymous(n) and n.endswith(".bias")]
+        return hits[0][: -len(".bias")] if len(hits) == 1 else None
 
     out: dict[str, torch.Tensor] = {}
     for name, init in inits.items():
         if init.data_type in _ONNX_FLOATS and not _anonymous(name):
-            out[name] = _tensor(arr(name))
+            out[name] = _tensor(numpy_helper.to_array(init))
     pieces = 0
-    for node in model.graph.node:
-        scope = _scope(node.name)
+    for node in graph.node:
         for slot, name in enumerate(node.input):
             if name not in inits or not _anonymous(name) or inits[name].data_type not in _ONNX_FLOATS:
                 continue
-            a = arr(name)
-            key = _anonymous_key(node, slot, scope, a)
-            if key is None:
-                if a.size > 1 and ("embeddings" in scope or "pos_embed" in scope):
-                    out[f"{scope}#piece{pieces}"] = _tensor(a)
-                    pieces += 1
-                continue
-            out.setdefault(key, _tensor(a))
+            a = numpy_helper.to_array(inits[name])
+            key = _anonymous_key(node, slot, a, named_bias(node))
+            if key is not None:
+                out.setdefault(key, _tensor(a))
+            elif a.size > 1:
+                out[f"{_scope(node.name)}#piece{pieces}"] = _tensor(a)
+                pieces += 1
     return out
 
 
@@ -199,8 +209,10 @@ def _scope(node_name: str) -> str:
     return ".".join(parts[:-1])
 
 
-def _anonymous_key(node: object, slot: int, scope: str, a: np.ndarray) -> str | None:
+def _anonymous_key(node: object, slot: int, a: np.ndarray, layer: str | None) -> str | None:
+    """Parameter name of an anonymous initializer from its consumer (``layer``: the name its bias gives)."""
     op = getattr(node, "op_type", "")
+    scope = layer or _scope(getattr(node, "name", ""))
     if not scope:
         return None
     if op == "MatMul" and slot == 1 and a.ndim == 2:
@@ -336,7 +348,8 @@ def _join_pos_embed(src: dict[str, torch.Tensor], layout: Layout, prefix: str, d
     key = prefix + _sources(layout, "pos_embed")[0]
     if key in src:
         return
-    pieces = [v for k, v in src.items() if "#piece" in k and d in v.shape]
+    scope = prefix.rstrip(".")
+    pieces = [v for k, v in src.items() if "#piece" in k and k.startswith(scope) and d in v.shape]
     cls = [v for v in pieces if v.numel() == d]
     grid = [v for v in pieces if v.numel() > d and v.numel() % d == 0 and _square(v.numel() // d)]
     if len(cls) != 1 or len(grid) != 1:
@@ -391,7 +404,8 @@ def convert(path: Path, *, arch: ViTArch | str | None = None) -> Converted:
             wrong.append(f"{' + '.join(names)} {tuple(t.shape)} (expected {tuple(want.shape)})")
             continue
         out[hub] = t.float().contiguous()
-    ignored = sorted(k for k in src if k not in used and not k.startswith(prefix)) if prefix else []
+    outside = (k.removesuffix("#T") for k in src if "#piece" not in k and not k.startswith(prefix))
+    ignored = sorted(set(outside)) if prefix else []
     extra = [] if fmt is SourceFormat.ONNX else _unexpected(src, used, prefix, layout)
     if missing or wrong or extra:
         _fail(path, model.arch, layout, missing, wrong, extra)
