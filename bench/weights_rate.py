@@ -9,9 +9,11 @@ photo (brighton_beach), for each input size and precision, timed interleaved (on
 round) so a change of machine load moves every setting alike. Printed: median rate, p10-p90 of the frame
 time, and the mean cosine of bf16 features to fp32.
 
-``realtime``: ``bench/realtime.py``'s flight (synthetic 1000 m map, Pattern Eight at 60 m, 24 Hz 640x512,
-every keyframe queried: the replay waits for the VPR worker) run with the ``rootsift`` pack and with a
-ViT-S/14 pack, alternately, ``--repeats`` times each.
+``realtime``: ``bench/realtime.py``'s flight (Pattern Eight at 60 m, 10 m/s, 24 Hz 640x512; over a 500 m
+synthetic map here, since the ViT pack's build is the slow part) run by ``foundloc run``'s pipeline with the
+``rootsift`` pack and with a ViT-S/14 pack, alternately, ``--repeats`` times each: as fast as possible
+(every keyframe queried: the replay waits for the VPR worker) and, with ``--paced``, at sensor rate (stale
+keyframes dropped, as on the drone).
 
 The extractor settings here (layer 9, value facet, 322 px, 32 clusters) are a provisional choice from a first
 look at independent forest flights, not the tuned ``anyloc-dinov2-vits14`` preset; speed depends only on the
@@ -137,7 +139,7 @@ def print_rate(rows: list[dict[str, Any]], layer: int, threads: int) -> None:
 def vit_pack(work: Path, ortho: Path, name: str, size: int, layer: int, clusters: int, precision: str) -> Path:
     from mapbuild.commands.build import run as build
 
-    pack = work / f"vits14-L{layer}-value-{size}px-{clusters}c-{precision}.fpack"
+    pack = work / f"vits14-L{layer}-value-{size}px-{clusters}c-{precision}-{ortho.stem}.fpack"
     if not pack.exists():
         print(f"building the ViT-S/14 pack {pack.name} ...", flush=True)
         t = time.perf_counter()
@@ -149,21 +151,48 @@ def vit_pack(work: Path, ortho: Path, name: str, size: int, layer: int, clusters
     return pack
 
 
+def prepare(work: Path, size_m: float, duration_s: float, seed: int) -> tuple[Path, Path, Path]:
+    """``bench/realtime.py``'s map (smaller: the ViT pack build is the slow part), rootsift pack and flight."""
+    from mapbuild.commands.build import run as build
+    from mapbuild.simulate import Pattern, Season
+    from mapbuild.simulate import run as simulate
+    from mapbuild.synthmap import SynthMapConf
+    from mapbuild.synthmap import run as synth
+
+    work.mkdir(parents=True, exist_ok=True)
+    ortho = work / f"synthmap_{int(size_m)}m.tif"
+    if not ortho.exists():
+        synth(SynthMapConf(size_m=size_m, seed=7), ortho)
+    pack = build([ortho], work / f"rootsift-{int(size_m)}m.fpack", tile_preset="quick", quiet=True)
+    flight = work / "flights" / f"eight-24hz-jpg-{int(duration_s)}s-s{seed}-{int(size_m)}m"
+    simulate({"trajectory": {"pattern": Pattern.EIGHT, "altitude_m": 60.0, "speed_mps": 10.0,
+                             "duration_s": duration_s},
+              "camera": {"rate_hz": 24.0, "width": 640, "height": 512, "image_format": "jpg"},
+              "appearance": {"season": Season.AUTUMN}, "seed": seed}, ortho, flight)
+    return ortho, pack, flight
+
+
 def bench_realtime(a: argparse.Namespace, name: str) -> None:
     import realtime  # bench/realtime.py
 
     cores = realtime.pin(a.cores)
-    sift_pack, flight = realtime.prepare(a.work, a.duration, a.seed)
-    vit = vit_pack(a.work, a.work / "synthmap_1000m.tif", name, a.size, a.layer, a.clusters, a.precision)
+    ortho, sift_pack, flight = prepare(a.work, a.map_m, a.duration, a.seed)
+    vit = vit_pack(a.work, ortho, name, a.size, a.layer, a.clusters, a.precision)
     print(f"running on {cores} core(s), {a.repeats} alternating repeats ...", flush=True)
-    results: dict[str, list[dict[str, Any]]] = {"rootsift": [], "vits14": []}
+    results: dict[str, list[dict[str, Any]]] = {}
+    modes = [False, True] if a.paced else [False]
     for i in range(a.repeats):
-        for label, pack in (("rootsift", sift_pack), ("vits14", vit)):
-            r = realtime.measure(pack, flight, a.work / "runs" / f"{label}-{i}", False, False, a.vio_preset)
-            results[label].append(r)
-            doc = r["doc"]
-            print(f"  {label} #{i}: real-time factor {doc['real_time_factor']:.2f}, wall {r['wall_s']:.1f} s, "
-                  f"ATE {r['ate_mean_m']:.1f} m, load {r['load'][0][0]:.1f}->{r['load'][1][0]:.1f}", flush=True)
+        for paced in modes:
+            for pack_name, pack in (("rootsift", sift_pack), ("vits14", vit)):
+                label = pack_name + (" paced" if paced else "")
+                out = a.work / "runs" / f"{label.replace(' ', '-')}-{i}"
+                r = realtime.measure(pack, flight, out, paced, False, a.vio_preset)
+                results.setdefault(label, []).append(r)
+                doc, c = r["doc"], r["doc"]["counts"]
+                print(f"  {label} #{i}: real-time factor {doc['real_time_factor']:.2f}, wall {r['wall_s']:.1f} s, "
+                      f"ATE {r['ate_mean_m']:.1f} m, keyframes {c['keyframes_submitted']} "
+                      f"(dropped {c['keyframes_dropped']}), late frames {c['late_frames']}, load "
+                      f"{r['load'][0][0]:.1f}->{r['load'][1][0]:.1f}", flush=True)
     for label, rs in results.items():
         best = max(rs, key=lambda r: float(r["doc"]["real_time_factor"]))
         rtfs = ", ".join(f"{float(r['doc']['real_time_factor']):.2f}" for r in rs)
@@ -185,9 +214,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--precision", choices=["fp32", "bf16"], default="fp32",
                     help="the pack's extractor precision (realtime); bf16 packing needs AVX-512")
     ap.add_argument("--duration", type=float, default=30.0)
+    ap.add_argument("--map-m", type=float, default=500.0, help="side of the synthetic map (realtime)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--cores", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--paced", action="store_true", help="also run paced at sensor rate (realtime)")
     ap.add_argument("--vio-preset", default="realtime")
     a = ap.parse_args(argv)
     t0 = time.perf_counter()
