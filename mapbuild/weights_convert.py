@@ -337,9 +337,9 @@ def _hub_view(layout: Layout, src: Mapping[str, torch.Tensor], prefix: str) -> d
                 view["blocks.0.ls1.gamma"] = src[k]
                 break
     for hub in ("blocks.0.mlp.w12.weight", "blocks.0.mlp.fc1.weight"):
-        s = prefix + _sources(layout, hub)[0]
-        if s in src:
-            view[hub] = src[s]
+        t = _lookup(src, prefix + _sources(layout, hub)[0])
+        if t is not None:
+            view[hub] = t
     return view
 
 
