@@ -198,6 +198,12 @@ def bench_realtime(a: argparse.Namespace, name: str) -> None:
         rtfs = ", ".join(f"{float(r['doc']['real_time_factor']):.2f}" for r in rs)
         print()
         print(realtime.table(best, f"{label} pack, best of {len(rs)} (real-time factors {rtfs})"))
+        # Under load the wall clock says little; CPU seconds per flight second do not depend on it much: the
+        # run fits 2 idle cores only if this is below 2 (and the frame path's CPU per frame below a period).
+        flight_s = float(best["doc"]["flight_duration_s"])
+        print(f"\nCPU seconds per flight second: {best['cpu_s'] / flight_s:.2f} (process), "
+              f"{best['main_cpu_s'] / flight_s:.2f} (frame path); VPR worker and prefetch: "
+              f"{(best['cpu_s'] - best['main_cpu_s']) / flight_s:.2f}")
 
 
 def main(argv: list[str] | None = None) -> int:
