@@ -226,6 +226,9 @@ def imu_consistency(path: Path, intervals: tuple[float, ...] = (0.1, 0.3, 1.0)) 
     gt, imu, n = fl.groundtruth, fl.imu, fl.imu.noise
     if gt is None:
         raise SystemExit(f"{path}: no state_groundtruth_estimate0, cannot measure the IMU error")
+    gt.require("--imu-consistency", "v_enu", "b_gyro", "b_accel")
+    v_enu, b_gyro, b_accel = gt.v_enu, gt.b_gyro, gt.b_accel
+    assert v_enu is not None and b_gyro is not None and b_accel is not None
     R_bi = np.asarray(imu.T_body_imu, float)[:3, :3]
     gyro, acc = imu.gyro @ R_bi.T, imu.accel @ R_bi.T
     t_gt = np.asarray(gt.t_ns)
@@ -235,7 +238,7 @@ def imu_consistency(path: Path, intervals: tuple[float, ...] = (0.1, 0.3, 1.0)) 
 
     def nav(i: int) -> Any:
         w, x, y, z = gt.q_wxyz[i]
-        return gtsam.NavState(gtsam.Pose3(gtsam.Rot3.Quaternion(w, x, y, z), gt.p_enu[i]), gt.v_enu[i])
+        return gtsam.NavState(gtsam.Pose3(gtsam.Rot3.Quaternion(w, x, y, z), gt.p_enu[i]), v_enu[i])
 
     buf = ImuBuffer(max_age_s=1e9)
     for k in range(len(imu.t_ns)):
@@ -248,7 +251,7 @@ def imu_consistency(path: Path, intervals: tuple[float, ...] = (0.1, 0.3, 1.0)) 
             i0, i1 = (int(np.clip(np.searchsorted(t_gt, imu.t_ns[k]), 0, len(t_gt) - 1)) for k in (s, s + step))
             if t_gt[i0] != imu.t_ns[s] or t_gt[i1] != imu.t_ns[s + step]:
                 continue  # the truth is not sampled at the IMU times: no exact comparison
-            b = gtsam.imuBias.ConstantBias(R_bi @ gt.b_accel[i0], R_bi @ gt.b_gyro[i0])
+            b = gtsam.imuBias.ConstantBias(R_bi @ b_accel[i0], R_bi @ b_gyro[i0])
             pim = gtsam.PreintegratedImuMeasurements(p, b)
             buf.integrate(pim, int(imu.t_ns[s]), int(imu.t_ns[s + step]))
             e = nav(i1).localCoordinates(pim.predict(nav(i0), b))
@@ -283,6 +286,8 @@ def scale_observability(path: Path, mode: str, every_s: float = 5.0, preset: str
     gt = fl.groundtruth
     if gt is None:
         raise SystemExit(f"{path}: no state_groundtruth_estimate0, cannot score")
+    gt.require("--scale-sigma", "v_enu")
+    assert gt.v_enu is not None
     with_range, with_baro = MODES[mode]
     conf = conf_for_flight(make_conf(preset, {**(overrides or {}), "use_range": with_range, "use_baro": with_baro}), fl)
     vio = VioEstimator(fl.camera, conf)

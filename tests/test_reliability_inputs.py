@@ -157,10 +157,7 @@ FLIGHT_CASES = [
     ("imu-yaml", "imu0/sensor.yaml", ("bytes", b"rate_hz: 200\n"), ["imu0/sensor.yaml", "noise"]),
     ("imu-T_BS", "imu0/sensor.yaml", ("yaml_set", "T_BS", [2, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]),
      ["imu0/sensor.yaml", "rigid"]),
-    ("gt-bad-origin", "state_groundtruth_estimate0/sensor.yaml", ("yaml_set", "origin", {"latitude": 123.0,
-                                                                                        "longitude": 7.0}),
-     ["state_groundtruth_estimate0/sensor.yaml", "origin"]),
-]
+]  # ground truth is never a refusal: tests/test_run_without_truth.py
 
 
 def mutate(flight: Path, rel: str, how: tuple) -> None:

@@ -41,8 +41,11 @@ def truth_in_pack(flight_path: Path, pack: Any) -> tuple[np.ndarray, np.ndarray,
     fl = Flight.open(flight_path)
     g, name = (fl.gnss_cam, "gnss_cam0") if fl.gnss_cam is not None else (fl.gnss, "gnss0")
     if g is None or len(g.t_ns) == 0:
-        raise FlightFormatError(flight_path, "no gnss0 ground truth to score against",
-                                hint="eval needs mav0/gnss0/data.csv")
+        from runtime.flight.format import GNSS_COLUMNS
+
+        why = "; ".join(n for n in fl.notes if "gnss" in n)
+        raise FlightFormatError(flight_path, "no gnss0 ground truth to score against" + (f" ({why})" if why else ""),
+                                hint=f"eval needs mav0/gnss0/data.csv with columns {list(GNSS_COLUMNS)}")
     e, n = pack.from_lonlat(g.longitude, g.latitude)
     return np.asarray(g.t_ns, np.int64), np.stack([np.asarray(e), np.asarray(n)], axis=1), name
 

@@ -44,6 +44,11 @@ GROUNDTRUTH_COLUMNS = (
     "b_a_RS_S_x [m s^-2]", "b_a_RS_S_y [m s^-2]", "b_a_RS_S_z [m s^-2]",
 )
 
+# Truth columns beyond the pose (timestamp, position, quaternion), by GroundTruth field: optional, as a real
+# flight's truth (a GNSS/INS or motion-capture export) often has no biases or velocity
+GROUNDTRUTH_OPTIONAL = {"v_enu": GROUNDTRUTH_COLUMNS[8:11], "b_gyro": GROUNDTRUTH_COLUMNS[11:14],
+                        "b_accel": GROUNDTRUTH_COLUMNS[14:17]}
+
 _UNIT = re.compile(r"\[[^\]]*\]")
 
 

@@ -1,17 +1,24 @@
 """Streaming reader of a flight recording (EuRoC/ASL layout plus optional sensors, see ``format``).
 
 ``Flight.open(path)`` parses and validates every CSV and YAML up front (they are small: a 10-minute flight's
-IMU is 120 000 rows) and reads images only when iterated, one at a time. Every problem is raised as a
-:class:`~runtime.errors.FlightFormatError` naming the file and, for CSV content, the line.
+IMU is 120 000 rows) and reads images only when iterated, one at a time. Every problem with what the localizer
+uses (camera, IMU, range, baro, heading) is raised as a :class:`~runtime.errors.FlightFormatError` naming the
+file and, for CSV content, the line.
+
+Ground truth (``state_groundtruth_estimate0``, ``gnss0``, ``gnss_cam0``) is never needed to localize: a real
+flight may have none, or a truth another tool wrote with fewer columns. A problem there is a note in
+:attr:`Flight.notes` (the same one-line message, and what the truth is still good for), never an error; the
+consumers that need truth (``--baseline vio-ip``, ``foundloc eval``, benchmarks) say what they lack. The truth's
+pose columns (timestamp, position, quaternion) are what makes it usable; velocity and biases are optional.
 """
 
 from __future__ import annotations
 
 import csv
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import cv2
 import numpy as np
@@ -213,14 +220,23 @@ class GroundTruth:
     t_ns: I64
     p_enu: F64  # (N,3) position of the body in ENU
     q_wxyz: F64  # (N,4) R_enu_body
-    v_enu: F64  # (N,3)
-    b_gyro: F64  # (N,3)
-    b_accel: F64  # (N,3)
+    v_enu: F64 | None  # (N,3); None when the csv has no velocity columns
+    b_gyro: F64 | None  # (N,3); None when the csv has no gyro-bias columns
+    b_accel: F64 | None  # (N,3); None when the csv has no accelerometer-bias columns
     origin: LocalENU | None
     sensor_yaml: Path | None = None
 
     def __len__(self) -> int:
         return len(self.t_ns)
+
+    def require(self, purpose: str, *fields: str) -> None:
+        """A :class:`FlightFormatError` saying ``purpose`` needs the optional ``fields`` (``v_enu``, ``b_gyro``,
+        ``b_accel``) that this truth lacks, naming their columns."""
+        missing = [f for f in fields if getattr(self, f) is None]
+        if missing:
+            cols = [c for f in missing for c in ff.GROUNDTRUTH_OPTIONAL[f]]
+            path = self.sensor_yaml.with_name(ff.DATA_CSV) if self.sensor_yaml else ff.GROUNDTRUTH
+            raise FlightFormatError(path, f"{purpose} needs the ground-truth column(s) {cols}, which it lacks")
 
     def require_origin(self, purpose: str) -> LocalENU:
         """The geodetic origin, or a :class:`FlightFormatError` saying ``purpose`` needs one."""
@@ -257,6 +273,8 @@ class Flight:
     gnss_cam: GnssSeries | None = None
     groundtruth: GroundTruth | None = None
     metadata: dict[str, Any] = field(default_factory=dict)
+    # what was wrong with the ground truth and left out (one line each; see the module docstring)
+    notes: list[str] = field(default_factory=list)
     _frame_lines: I64 = field(default_factory=lambda: np.zeros(0, np.int64), repr=False)
 
     def __len__(self) -> int:
@@ -281,14 +299,15 @@ class Flight:
         files = [cam_dir / "data" / f for f in cam["filename"]]
         imu = _read_imu(mav / ff.IMU)
         metadata = _read_yaml(root / ff.FLIGHT_YAML, required=False)
+        notes: list[str] = []
         return cls(
             path=root, camera=camera, frame_t_ns=cam["timestamp"], frame_files=files, imu=imu,
             range=_read_series(mav / ff.RANGE, ff.RANGE_COLUMNS),
             baro=_read_series(mav / ff.BARO, ff.BARO_COLUMNS),
             heading=_read_series(mav / ff.HEADING, ff.HEADING_COLUMNS),
-            gnss=_read_gnss(mav / ff.GNSS), gnss_cam=_read_gnss(mav / ff.GNSS_CAM),
-            groundtruth=_read_groundtruth(mav / ff.GROUNDTRUTH), metadata=metadata,
-            _frame_lines=cam["_lines"],
+            gnss=_truth(_read_gnss, mav / ff.GNSS, notes), gnss_cam=_truth(_read_gnss, mav / ff.GNSS_CAM, notes),
+            groundtruth=_truth(lambda d: _read_groundtruth(d, notes), mav / ff.GROUNDTRUTH, notes),
+            metadata=metadata, _frame_lines=cam["_lines"], notes=notes,
         )
 
     def image(self, i: int) -> NDArray[np.uint8]:
@@ -337,7 +356,21 @@ def _read_gnss(d: Path) -> GnssSeries | None:
     return GnssSeries(c["timestamp"], c["latitude"], c["longitude"], c["altitude"])
 
 
-def _read_groundtruth(d: Path) -> GroundTruth | None:
+_T = TypeVar("_T")
+
+
+def _truth(read: Callable[[Path], _T | None], d: Path, notes: list[str]) -> _T | None:
+    """``read(d)`` of a ground-truth folder, or None with the problem appended to ``notes`` (never raised)."""
+    try:
+        return read(d)
+    except FlightFormatError as exc:
+        notes.append(f"ground truth left out: {exc} (the localizer never uses it; --baseline vio-ip and foundloc "
+                     "eval need it)")
+        return None
+
+
+def _read_groundtruth(d: Path, notes: list[str]) -> GroundTruth | None:
+    """The truth of ``d``; a malformed origin or missing optional columns are noted, the rest is kept."""
     if not d.is_dir():
         return None
     # Stock EuRoC ground truth has a sensor.yaml without origin (or none at all): local truth only.
@@ -353,13 +386,33 @@ def _read_groundtruth(d: Path) -> GroundTruth | None:
                 raise ValueError("out of range")
             origin = LocalENU(lat, lon, alt)
         except (TypeError, KeyError, ValueError):
-            raise FlightFormatError(d / ff.SENSOR_YAML, "origin must be {latitude, longitude, altitude} "
-                                    "(degrees within range, metres)") from None
+            notes.append(f"ground truth without geodetic origin: {d / ff.SENSOR_YAML}: origin must be "
+                         "{latitude, longitude, altitude} (degrees within range, metres); the truth is local only")
     k = ff.keys(ff.GROUNDTRUTH_COLUMNS)
-    c = read_csv(d / ff.DATA_CSV, k)
+    header = set(_header_keys(d / ff.DATA_CSV))
+    present = {name: ff.keys(cols) for name, cols in ff.GROUNDTRUTH_OPTIONAL.items()
+               if all(key in header for key in ff.keys(cols))}
+    # the pose columns are required (read_csv names the missing ones), the others as far as the header has them
+    c = read_csv(d / ff.DATA_CSV, k[:8] + tuple(key for keys in present.values() for key in keys))
+    for name, names in ff.GROUNDTRUTH_OPTIONAL.items():
+        if name not in present:
+            notes.append(f"ground truth {d / ff.DATA_CSV} has no column(s) {list(names)}: its {name} is left out")
 
     def cols(*names: str) -> F64:
         return np.stack([c[n] for n in names], axis=1)
 
-    return GroundTruth(c["timestamp"], cols(*k[1:4]), cols(*k[4:8]), cols(*k[8:11]), cols(*k[11:14]),
-                       cols(*k[14:17]), origin, d / ff.SENSOR_YAML)
+    opt = {name: cols(*keys) for name, keys in present.items()}
+    return GroundTruth(c["timestamp"], cols(*k[1:4]), cols(*k[4:8]), opt.get("v_enu"), opt.get("b_gyro"),
+                       opt.get("b_accel"), origin, d / ff.SENSOR_YAML)
+
+
+def _header_keys(path: Path) -> list[str]:
+    """Column keys of a CSV's header line ([] when it cannot be read: ``read_csv`` then names the problem)."""
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as fh:
+            for row in csv.reader(fh):
+                if row and any(cell.strip() for cell in row):
+                    return [ff.column_key(cell) for cell in row]
+    except (OSError, UnicodeDecodeError, csv.Error):
+        pass
+    return []

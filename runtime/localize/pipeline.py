@@ -180,6 +180,8 @@ def _run(conf: PipelineConf, inputs: RunInputs, spec: Any, source: Any, pack: An
     from runtime.sources import CameraFrame, GnssSample, HeadingSample, ImuSample, RangeSample, Stream
 
     flight = getattr(source, "flight", None)  # the opened flight folder (for VIO+IP's truth), if that is the source
+    if conf.baseline is Baseline.VIO_IP:  # refuse a flight without the truth it needs before running it
+        _initial_pose_from_truth(_truth_flight(source, spec), pack, 0)
     n_known = None if flight is None else len(flight.frame_t_ns)
     if n_known is not None and conf.max_frames is not None:
         n_known = min(conf.max_frames, n_known)
@@ -195,7 +197,9 @@ def _run(conf: PipelineConf, inputs: RunInputs, spec: Any, source: Any, pack: An
     odo = odometry if odometry is not None else make_odometry(source, conf)
     query_fn = None if no_vpr else make_query(pack, source, conf)
     external = _external_retrievals(inputs.retrievals, pack) if inputs.retrievals is not None else []
-    notes: list[str] = []
+    notes: list[str] = list(getattr(flight, "notes", None) or [])  # ground truth left out (runtime.flight.reader)
+    for note in notes:
+        say(f"  note: {note}")
     if query_fn is not None and conf.registration and conf.baseline is Baseline.FULL and not can_register(pack):
         notes.append(f"sub-tile registration skipped: the pack has no {TILE_IMAGES} (slimmed with mapbuild "
                      "export --onboard); fixes are tile-level")
@@ -910,8 +914,12 @@ def _initial_pose_from_truth(flight: Any, pack: Any, t: int) -> tuple[F64, float
     """VIO+IP only: map position and map yaw of the body at time ``t``, from the ground truth."""
     gt = flight.groundtruth
     if gt is None:
-        raise ConfigError("--baseline vio-ip", f"{flight.path}: needs state_groundtruth_estimate0 for the "
-                          "known initial pose", hint="use a simulated flight or another baseline")
+        from runtime.flight.format import GROUNDTRUTH_COLUMNS
+
+        why = "; ".join(getattr(flight, "notes", None) or []) or "there is none"
+        raise ConfigError("--baseline vio-ip", f"{flight.path}: needs the known initial pose from "
+                          f"state_groundtruth_estimate0/data.csv, columns {list(GROUNDTRUTH_COLUMNS[:8])}, and "
+                          f"the geodetic origin of its sensor.yaml ({why})", hint="use another baseline")
     k = int(np.clip(np.searchsorted(gt.t_ns, t), 0, len(gt.t_ns) - 1))
     lat, lon, _ = gt.require_origin("--baseline vio-ip").to_geodetic(gt.p_enu[k][None])
     e, n = pack.from_lonlat(float(lon[0]), float(lat[0]))
