@@ -36,6 +36,9 @@ wall clock (the real-time budget, faithful only on an idle machine).
     nice -n 5 python bench/vio.py --no-synthetic --sim-matrix --sim-rate-hz 12 --modes range baro \
         --save-rows /tmp/vio-rows.jsonl
     python bench/vio.py --no-synthetic --load-rows /tmp/vio-rows.jsonl   # the table again, from saved rows
+    # sensor grades: a consumer MEMS IMU without an accelerometer calibration (the usual real flight), 20 Hz
+    nice -n 5 python bench/vio.py --no-synthetic --sim-matrix --grades consumer --calib no --sim-rate-hz 20 \
+        --duration 60 --seeds 1 --modes range baro
     python bench/vio.py --imu-consistency FLIGHT ...   # IMU error vs its sensor.yaml model (needs truth)
     python bench/vio.py --scale-sigma FLIGHT --modes baro range   # the estimator's own scale sigma (needs truth)
     python bench/vio.py --scale-sigma FLIGHT --modes baro --duration 15 --conf '{"backend": {"lag_s": 100}}'  # batch
@@ -155,7 +158,7 @@ def _evaluate(cam: PinholeRadTan, conf: Any, events: Iterator[tuple[str, int, An
                            "tracked_pct": 100.0 * len(est) / max(n_frames, 1),
                            "init_s": (t_track - t_first) * 1e-9 if t_track is not None and t_first is not None
                            else math.inf,
-                           "reasons": [r for r in vio.stats.reasons if "reset" in r]}
+                           "reasons": [_reason_at(r, t_first) for r in vio.stats.reasons if "reset" in r]}
     if len(est) > 10:
         rep = drift(np.array(est), np.array(gt))
         row.update(dist_m=rep.distance_m, drift_pct=rep.drift_pct, final_pct=rep.final_drift_pct,
@@ -168,6 +171,47 @@ def _evaluate(cam: PinholeRadTan, conf: Any, events: Iterator[tuple[str, int, An
     return row
 
 
+def _reason_at(reason: str, t_first: int | None) -> str:
+    """``"T_NS: reset: WHY"`` as ``"t=12.3 s: WHY"`` (seconds since the first frame)."""
+    head, _, why = reason.partition(": ")
+    try:
+        t = (int(head) - (t_first or 0)) * 1e-9
+    except ValueError:
+        return reason
+    return f"t={t:.1f} s: {why.removeprefix('reset: ')}"
+
+
+def flight_cell(fl: Any) -> dict[str, Any]:
+    """What a flight is in the matrix, from the flight itself: route, condition and altitude from ``flight.yaml``
+    (``mapbuild simulate`` writes them), the IMU grade from ``flight.yaml`` or else from its ``sensor.yaml``
+    gyro noise density (tactical < 1e-5 <= industrial < 1e-4 <= consumer, rad/s/sqrt(Hz)), and whether an
+    accelerometer calibration is there for the VIO (``pipeline.flight_acc_bias``: what the estimator sees)."""
+    from runtime.vio.pipeline import flight_acc_bias
+
+    meta = fl.metadata or {}
+    cond = meta.get("conditions") or {}
+    traj = (meta.get("config") or {}).get("trajectory") or {}
+    g = float(fl.imu.noise.gyroscope_noise_density)
+    grade = cond.get("imu_grade") or ("tactical" if g < 1e-5 else "industrial" if g < 1e-4 else "consumer")
+    look = [f"{k}={cond[k]}" for k, neutral in (("season", "as-mapped"), ("light", "noon"), ("weather", "clear"))
+            if cond.get(k) not in (None, neutral)]
+    alt = cond.get("altitude_m", traj.get("altitude_m"))
+    return {"route": cond.get("pattern", traj.get("pattern", "?")), "condition": ",".join(look) or "clear",
+            "grade": grade, "calib": flight_acc_bias(fl) is not None,
+            "alt_m": float(alt) if alt is not None else math.nan, "rate_hz": float(fl.camera.rate_hz)}
+
+
+# Targets per matrix cell (drift in % of the distance flown): with a rangefinder also no reset and no divergence
+TARGET_DRIFT_PCT = {"range": 1.0, "baro": 2.0, "none": math.inf}
+
+
+def meets_target(row: dict[str, Any]) -> bool:
+    ok = row["drift_pct"] <= TARGET_DRIFT_PCT.get(row["mode"], math.inf)
+    if row["mode"] == "range":
+        ok = ok and row["resets"] == 0 and not row["diverged"]
+    return bool(ok)
+
+
 # route x (condition, altitude): each seed takes the next condition, so that 3 seeds cover 12 conditions
 SIM_CONDITIONS = [
     ({"weather": "clear"}, 50.0), ({"weather": "haze"}, 60.0), ({"light": "low-sun"}, 80.0),
@@ -177,13 +221,48 @@ SIM_CONDITIONS = [
 ]
 
 
+# IMU grades of the sim-matrix as overrides of the simulator's ImuConf (used when the simulator has no named grades):
+# consumer MEMS (MPU-6000 / ICM-20602 / BMI088 class), industrial (the simulator's defaults, Epson M-G365 class)
+SIM_GRADES: dict[str, dict[str, Any]] = {
+    "consumer": {"gyroscope_noise_density": 1.7e-4, "gyroscope_random_walk": 2.0e-5, "gyro_bias_init_std": 2.0e-3,
+                 "accelerometer_noise_density": 1.5e-3, "accelerometer_random_walk": 2.0e-4},
+    "industrial": {},
+}
+
+
+def _grade_conf(grade: str, calib: bool, seed: int) -> dict[str, Any]:
+    """The ``imu`` layer of a simulated flight of ``grade``: the simulator's named grade when it has them, else
+    :data:`SIM_GRADES`; a consumer chip's constant accelerometer bias 0.03-0.06 m/s^2 per axis with random signs."""
+    import mapbuild.simulate as sim
+
+    if hasattr(sim, "ImuGrade"):
+        return {"grade": grade, "accel_calibration": calib}
+    imu = dict(SIM_GRADES[grade])
+    if grade == "consumer":
+        rng = np.random.default_rng(1000 + seed)
+        imu["accel_bias_const"] = tuple(float(x) for x in rng.uniform(0.03, 0.06, 3) * rng.choice([-1.0, 1.0], 3))
+    return imu
+
+
+def _drop_calibration(flight: Path) -> None:
+    """Remove the accelerometer calibration a simulator without that option always writes (imu0/sensor.yaml)."""
+    import yaml
+
+    f = flight / "mav0" / "imu0" / "sensor.yaml"
+    d = yaml.safe_load(f.read_text())
+    if d.pop("accelerometer_bias", None) is not None:
+        f.write_text(yaml.safe_dump(d, sort_keys=False))
+
+
 def _sim_matrix(root: Path, patterns: list[str] | None, seeds: int, duration: float,
-                rate_hz: float = 24.0) -> list[Path]:
+                rate_hz: float = 24.0, grades: tuple[str, ...] = ("industrial",),
+                calibs: tuple[bool, ...] = (True,)) -> list[Path]:
     """Simulated flights of the matrix, generated once into ``root`` (the simulator is idempotent).
 
     ``rate_hz`` is the camera rate (640x512 either way). A lower rate than the product's 24 Hz makes the
     matrix cheaper without flattering it: keyframes are chosen by parallax (so the backend sees the same
-    keyframes), the IMU stays at 200 Hz, and the frontend tracks twice the image motion per frame."""
+    keyframes), the IMU stays at 200 Hz, and the frontend tracks twice the image motion per frame.
+    ``grades`` x ``calibs``: the IMU grades and whether the flight carries an accelerometer calibration."""
     from mapbuild.simulate import run as simulate
     from mapbuild.synthmap import SynthMapConf
     from mapbuild.synthmap import run as synth_map
@@ -197,13 +276,23 @@ def _sim_matrix(root: Path, patterns: list[str] | None, seeds: int, duration: fl
     for seed in range(seeds):
         for i, pattern in enumerate(patterns or ["eight", "rectangle", "lawnmower", "random"]):
             cond, alt = SIM_CONDITIONS[(i + 4 * seed) % len(SIM_CONDITIONS)]
-            name = f"{pattern}_{'_'.join(cond.values())}_{int(alt)}m_s{seed}_{int(duration)}s"
-            if rate_hz != 24.0:
-                name += f"_{rate_hz:g}hz"
-            conf = {"trajectory": {"pattern": pattern, "altitude_m": alt, "speed_mps": 10.0, "duration_s": duration},
-                    "appearance": cond, "camera": {"image_format": "jpg", "rate_hz": rate_hz}, "seed": seed}
-            print(f"  simulating {name} (cached)", flush=True)
-            out.append(simulate(conf, ortho, root / name))
+            for grade in grades:
+                for calib in calibs:
+                    name = f"{pattern}_{'_'.join(cond.values())}_{int(alt)}m_s{seed}_{int(duration)}s"
+                    if rate_hz != 24.0:
+                        name += f"_{rate_hz:g}hz"
+                    if (grade, calib) != ("industrial", True):
+                        name += f"_{grade}{'' if calib else '_nocal'}"
+                    conf = {"trajectory": {"pattern": pattern, "altitude_m": alt, "speed_mps": 10.0,
+                                           "duration_s": duration},
+                            "appearance": cond, "camera": {"image_format": "jpg", "rate_hz": rate_hz}, "seed": seed}
+                    if (grade, calib) != ("industrial", True):
+                        conf["imu"] = _grade_conf(grade, calib, seed)
+                    print(f"  simulating {name} (cached)", flush=True)
+                    path = Path(simulate(conf, ortho, root / name))
+                    if not calib:
+                        _drop_calibration(path)
+                    out.append(path)
     return out
 
 
@@ -329,15 +418,24 @@ def _flight_truth(fl: Any) -> Any:
 
 
 def _print(rows: list[dict[str, Any]]) -> None:
-    cols = ["flight", "mode", "dist_m", "drift_pct", "final_pct", "scale_pct", "local_scale_pct", "resets", "init_s",
-            "tracked_pct", "fps", "fps_wall"]
-    print(" | ".join(f"{c:>12}" for c in cols))
+    cols = ["route", "condition", "grade", "calib", "alt_m", "mode", "dist_m", "drift_pct", "final_pct", "scale_pct",
+            "local_scale_pct", "resets", "diverged", "target", "init_s", "tracked_pct", "fps", "fps_wall"]
+    for r in rows:
+        r.setdefault("route", r.get("flight", "?"))
+        r["target"] = meets_target(r)
+    w = {c: max(len(c), *(len(f"{r.get(c, '')!s}") if not isinstance(r.get(c), float) else 7 for r in rows))
+         for c in cols}
+    print(" | ".join(f"{c:>{w[c]}}" for c in cols))
     for r in rows:
         cells = []
         for c in cols:
             v = r.get(c, "")
-            cells.append(f"{v:>12.2f}" if isinstance(v, float) else f"{v!s:>12}")
+            cells.append(f"{v:>{w[c]}.2f}" if isinstance(v, float) else f"{v!s:>{w[c]}}")
         print(" | ".join(cells))
+    print(f"target per cell: drift <= {TARGET_DRIFT_PCT['range']:g} % with a rangefinder and no reset or divergence; "
+          f"<= {TARGET_DRIFT_PCT['baro']:g} % with the barometer only. A straight leg at constant speed does not "
+          "observe the scale without a rangefinder (see runtime/vio/backend.py): baro rows of such routes measure "
+          "what the initial height held")
     ok = [r for r in rows if math.isfinite(r["drift_pct"])]
     for mode in MODES:
         sub = [r for r in ok if r["mode"] == mode]
@@ -347,16 +445,22 @@ def _print(rows: list[dict[str, Any]]) -> None:
         s = np.array([r["scale_pct"] for r in sub])
         n_all = sum(r["mode"] == mode for r in rows)
         print(f"overall mode={mode}: runs {n_all} ({n_all - len(sub)} never tracked), drift mean {d.mean():.2f} % "
-              f"max {d.max():.2f} %, scale error mean {s.mean():.2f} % max {s.max():.2f} %, "
-              f"resets {sum(r['resets'] for r in rows if r['mode'] == mode)}, "
-              f"diverged {sum(r['diverged'] for r in rows if r['mode'] == mode)}")
+              f"median {np.median(d):.2f} % max {d.max():.2f} %, scale error mean {s.mean():.2f} % "
+              f"max {s.max():.2f} %, resets {sum(r['resets'] for r in rows if r['mode'] == mode)}, "
+              f"diverged {sum(r['diverged'] for r in rows if r['mode'] == mode)}, "
+              f"cells on target {sum(r['target'] for r in rows if r['mode'] == mode)}/{n_all}")
+        for grade in sorted({r.get("grade", "?") for r in sub}):
+            g = np.array([r["drift_pct"] for r in sub if r.get("grade", "?") == grade])
+            print(f"    grade {grade}: runs {len(g)}, drift mean {g.mean():.2f} % max {g.max():.2f} %")
     if ok:
         d = np.array([r["drift_pct"] for r in ok])
         print(f"overall: runs {len(rows)}, drift mean {d.mean():.2f} % max {d.max():.2f} %, "
               f"resets {sum(r['resets'] for r in rows)}")
+    print("every reset (a failure, with the estimator's reason):" if any(r.get("reasons") for r in rows)
+          else "no resets")
     for r in rows:
         for why in r.get("reasons", []):
-            print(f"  {r['flight']} {r['mode']}: {why}")
+            print(f"  {r['flight']} {r['mode']}: reset at {why}")
     fps = np.array([r["fps"] for r in rows])
     # rows saved before the wall clock was recorded (--load-rows) have none
     wall = np.array([r.get("fps_wall", math.nan) for r in rows], float)
@@ -396,6 +500,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--patterns", nargs="+", default=None, help="sim-matrix routes (eight rectangle lawnmower random)")
     ap.add_argument("--sim-rate-hz", type=float, default=24.0,
                     help="sim-matrix camera rate (640x512 either way; see _sim_matrix for why 12 Hz does not flatter)")
+    ap.add_argument("--grades", nargs="+", choices=sorted(SIM_GRADES), default=["industrial"],
+                    help="sim-matrix IMU grades")
+    ap.add_argument("--calib", nargs="+", choices=["yes", "no"], default=["yes"],
+                    help="sim-matrix: flights with (yes) / without (no) an offline accelerometer calibration")
     ap.add_argument("--save-rows", type=Path, default=None, help="append each scored run to this JSON-lines file")
     ap.add_argument("--load-rows", nargs="*", type=Path, default=[],
                     help="JSON-lines files of earlier runs (--save-rows) to print in the same table")
@@ -450,7 +558,7 @@ def main(argv: list[str] | None = None) -> int:
     flights = list(args.flights)
     if args.sim_matrix:
         flights += _sim_matrix(args.sim_dir, args.patterns, args.seeds or 3, args.duration or 100.0,
-                               args.sim_rate_hz)
+                               args.sim_rate_hz, tuple(args.grades), tuple(c == "yes" for c in args.calib))
     for path in flights:
         from runtime.flight import Flight
 
@@ -461,7 +569,7 @@ def main(argv: list[str] | None = None) -> int:
                                                            "use_baro": with_baro}), fl)
             row = _evaluate(fl.camera, conf, flight_events(fl, use_range=with_range, use_baro=with_baro),
                             _flight_truth(fl))
-            row.update(flight=path.name, mode=mode)
+            row.update(flight=path.name, mode=mode, **flight_cell(fl))
             rows.append(row)
             if args.save_rows is not None:
                 with args.save_rows.open("a") as f:
@@ -469,6 +577,8 @@ def main(argv: list[str] | None = None) -> int:
                                         for k, v in row.items()}) + "\n")
             print(f"  {path.name} {mode}: drift {row['drift_pct']:.2f} %, resets {row['resets']}, "
                   f"init {row['init_s']:.1f} s", flush=True)
+            for why in row["reasons"]:
+                print(f"    reset at {why}", flush=True)
     if rows:
         _print(rows)
     return 0

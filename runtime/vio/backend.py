@@ -77,6 +77,7 @@ from numpy.typing import NDArray
 from runtime.camera import PinholeRadTan
 from runtime.vio.conf import LandmarkWindow, Smoother, VioConf
 from runtime.vio.frontend import FrameTracks
+from runtime.vio.health import ResidualLevel
 
 F64 = NDArray[np.float64]
 
@@ -173,7 +174,9 @@ class Backend:
         self.started = False
         self.qr_retries = 0  # updates that Cholesky failed and QR completed (see _update)
         self.window_residual_px: float | None = None  # the last window's typical reprojection residual
-        self._inconsistent = 0  # keyframes in a row over BackendConf.max_window_residual_px
+        self._inconsistent = 0  # keyframes in a row over the residual threshold (runtime.vio.health)
+        # the flight's own level of that residual: it outlives the windows (it measures the sensor and the scene)
+        self.residual_level = ResidualLevel(conf.backend)
         self._oldest_stamp = conf.backend.landmark_window is LandmarkWindow.OLDEST_KEYFRAME
 
     # --- lifecycle ----------------------------------------------------------------------------------
@@ -395,6 +398,8 @@ class Backend:
         self.kf_t[k] = t_ns
         self.kf_pose[k] = pose_pred
         n_visual = self._add_visual(k, ts, tracks, g, vals, stamps, has_range) if tracks is not None else 0
+        if tracks is not None:
+            self.residual_level.add_tracking(tracks.track_noise_px)
         if isinstance(self.smoother, gtsam.BatchFixedLagSmoother):
             self._optimise(g, vals, stamps, n_visual > 0, (self.kf_t[k_prev] - self.t0_ns) * 1e-9)
         else:
@@ -569,15 +574,17 @@ class Backend:
                                  f"|bg|={np.linalg.norm(self.bias.gyroscope()):.3f}")
 
     def _check_images(self, est: gtsam.Values) -> None:
-        """Reset a window that no longer explains its images (``BackendConf.max_window_residual_px``).
+        """Reset a window that no longer explains its images: its typical residual over the threshold derived from
+        this flight's own healthy windows (:class:`runtime.vio.health.ResidualLevel`, ``BackendConf``).
 
         Why: a window can converge to, or be marginalised at, a wrong state that is still plausible to
         ``_check``: on the 160x128 test flight, with the damped search capped too low, the scale grew tenfold
         over 20 s at ordinary speeds and biases, and nothing reset. The images notice at once: the projection
         factors' mean Huber loss per observation rose from ~0.1 to 5 within 1.6 s of the start and to 50 later,
         while a converged window keeps it near 0.15 (0.5 px). The residual is read as the one whose Huber loss is
-        that mean (``r = sqrt(2 e)`` below the Huber corner ``k``, ``e / k + k / 2`` above), in pixels, so the
-        threshold is on the scale of the landmark gate (``max_reproj_px``). A few keyframes in a row, because one
+        that mean (``r = sqrt(2 e)`` below the Huber corner ``k``, ``e / k + k / 2`` above), in pixels. The threshold
+        is relative to the flight's level, not a pixel constant: a noisier sensor's healthy window is typically a few
+        pixels off and must not reset (see :mod:`runtime.vio.health`). A few keyframes in a row, because one
         window can be briefly poor (a burst of mistracked points before the Huber loss and the gate drop them).
         Cost: 2-4.5 ms per keyframe at 640x512 (~1700 factors in the window, one Python call each)."""
         bc = self.conf.backend
@@ -596,10 +603,12 @@ class Backend:
         e, k = total / n, bc.huber_k
         r = math.sqrt(2.0 * e) if e <= 0.5 * k * k else e / k + 0.5 * k
         self.window_residual_px = r * bc.pixel_sigma
-        self._inconsistent = self._inconsistent + 1 if self.window_residual_px > bc.max_window_residual_px else 0
+        over = self.residual_level.exceeds(self.window_residual_px)
+        self._inconsistent = self._inconsistent + 1 if over else 0
         if self._inconsistent >= bc.inconsistent_keyframes:
             raise InconsistentStateError(f"window inconsistent with its images: typical reprojection residual "
-                                         f"{self.window_residual_px:.1f} px at {self._inconsistent} keyframes in a row")
+                                         f"{self.window_residual_px:.1f} px over {self.residual_level.describe()} "
+                                         f"at {self._inconsistent} keyframes in a row")
 
     def _covariance(self, est: gtsam.Values, k: int, pim: gtsam.PreintegratedCombinedMeasurements) -> F64:
         due = (self.kf_t[k] - self._cov_t_ns) * 1e-9 >= self.conf.backend.covariance_every_s

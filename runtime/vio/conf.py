@@ -126,14 +126,21 @@ class BackendConf:
     max_speed_mps: float = 80.0
     max_acc_bias: float = 1.5
     max_gyro_bias: float = 0.2
-    # Consistency with the images (``Backend._check_images``): the estimator resets when the converged window's
-    # typical reprojection residual (the residual whose Huber loss is the window's mean) exceeds this many pixels
-    # at ``inconsistent_keyframes`` keyframes in a row; 0 turns the check off. The default is the landmark gate
-    # (``max_reproj_px``): the typical observation at the gate. Measured, windows that explain their images:
-    # median 0.57 px, 99th percentile 1.34 px, at most 1.74 px (eight, rain, 80 m) over the 24 runs of the VIO
-    # matrix (3426 keyframes); a window marginalised before it converged and then diverging (scale error 955 %)
-    # passed 4 px 1.6 s after its start and 40 px later, while every other check (speed, biases) still passed.
-    max_window_residual_px: float = 4.0
+    # Consistency with the images (``Backend._check_images``, ``runtime.vio.health``): the estimator resets when the
+    # converged window's typical reprojection residual is over a threshold derived from the flight's own measured
+    # noise, at ``inconsistent_keyframes`` keyframes in a row: ``window_residual_ratio`` x the median of its healthy
+    # windows so far, ``window_residual_track_ratio`` x the tracker's frame-to-frame noise (FrameTracks.track_noise_px),
+    # at least the floor, at most the ceiling ``max_window_residual_px`` (which is also the threshold until the first
+    # ``window_residual_min_history`` windows have passed); max_window_residual_px 0 turns the check off. Measured on
+    # our renderer (160x128 and 640x512): healthy windows 0.2-0.72 px, 2-10x the tracker noise (0.065 px clean,
+    # 0.16-0.23 px with a noisy JPEG camera); the divergence of tests/test_vio_health.py 0.2 -> 1.6 px in 4 s, 30 px
+    # by 11 s. See runtime/vio/health.py.
+    max_window_residual_px: float = 20.0  # five landmark gates (max_reproj_px): no healthy window is that far off
+    window_residual_floor_px: float = 2.0
+    window_residual_ratio: float = 3.0
+    window_residual_track_ratio: float = 15.0
+    window_residual_history: int = 60  # keyframes (~20-40 s): follows a change of scene or light slowly
+    window_residual_min_history: int = 3
     inconsistent_keyframes: int = 3
     covariance: bool = True
     covariance_every_s: float = 1.0  # the marginal covariance costs more than an update; IMU growth between

@@ -22,6 +22,7 @@ RANSAC (5-point, same 1.5 px threshold) rejects only 76 % of the outliers. Homog
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -49,6 +50,10 @@ class FrameTracks:
     parallax_px: float  # rotation-compensated median displacement since the last keyframe
     textureless: bool
     new_track_ratio: float
+    # median distance (undistorted px) of this frame's tracked points from the previous frame's through the
+    # frame-to-frame homography, over all tracked points (RANSAC's own inliers are cut at its threshold): the
+    # tracker's measured noise here, independent of the backend's state (runtime.vio.health); NaN when unknown
+    track_noise_px: float = math.nan
 
 
 class Frontend:
@@ -61,6 +66,7 @@ class Frontend:
         self.K_inv = np.linalg.inv(self.K)
         self._dist = np.asarray(camera.dist, np.float64)
         self._next_id = 0
+        self._H: NDArray[np.float64] | None = None  # the last frame-to-frame homography (RANSAC)
         self.reset()
 
     def reset(self) -> None:
@@ -153,7 +159,8 @@ class Frontend:
         if len(uv0) < 8:
             return np.ones(len(uv0), bool)
         if c.ransac is RansacModel.HOMOGRAPHY:
-            _, inl = cv2.findHomography(uv0, uv1, cv2.RANSAC, c.ransac_thresh_px, maxIters=500, confidence=0.995)
+            H, inl = cv2.findHomography(uv0, uv1, cv2.RANSAC, c.ransac_thresh_px, maxIters=500, confidence=0.995)
+            self._H = None if H is None else np.asarray(H, np.float64)
         else:
             _, inl = cv2.findEssentialMat(uv0, uv1, self.K, cv2.RANSAC, 0.995, c.ransac_thresh_px)
         if inl is None:
@@ -173,6 +180,7 @@ class Frontend:
         R = np.eye(3) if R_cur_prev is None else np.asarray(R_cur_prev, float)
         self._R_cur_kf = R @ self._R_cur_kf
         n_tracked = 0
+        noise = math.nan
         if self._prev_pyr is not None and len(self._px):
             uv_prev = self._undistort(self._px)
             uv_pred = self._rotate(uv_prev, R) + self._flow
@@ -189,7 +197,9 @@ class Frontend:
             n_tracked = int(ok.sum())
             ids, px1, uv_prev, uv_pred = self._ids[ok], px1[ok], uv_prev[ok], uv_pred[ok]
             uv1 = self._undistort(px1)
+            self._H = None
             inl = self._ransac(uv_prev, uv1)
+            noise = _transfer_median(self._H, uv_prev, uv1)
             ids, px1, uv1 = ids[inl], px1[inl], uv1[inl]
             if len(uv1) >= 5:
                 derot = uv1 - self._rotate(uv_prev[inl], R)
@@ -236,4 +246,15 @@ class Frontend:
             self._kf_t_ns = t_ns
             self._R_cur_kf = np.eye(3)
         return FrameTracks(t_ns, self._ids.copy(), uv, n_tracked, n_inliers, bool(is_kf), parallax,
-                           bool(textureless), n_new / max(len(self._ids), 1))
+                           bool(textureless), n_new / max(len(self._ids), 1), noise)
+
+
+def _transfer_median(H: NDArray[np.float64] | None, uv0: F64, uv1: F64) -> float:
+    """Median transfer error ``|H uv0 - uv1|`` (px) over all points; NaN without a homography or points."""
+    if H is None or len(uv0) < 8:
+        return math.nan
+    h = np.hstack([uv0, np.ones((len(uv0), 1))]) @ np.asarray(H, float).T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d = np.linalg.norm(h[:, :2] / h[:, 2:3] - uv1, axis=1)
+    d = d[np.isfinite(d)]
+    return float(np.median(d)) if len(d) else math.nan
