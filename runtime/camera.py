@@ -78,6 +78,12 @@ class PinholeRadTan:
             raise FlightFormatError(source, f"camera_model {model!r} is not supported (only 'pinhole')")
         if dmodel not in ("radial-tangential", "radtan", "plumb_bob", "none"):
             raise FlightFormatError(source, f"distortion_model {dmodel!r} is not supported (radial-tangential)")
+        if any(v != 0.0 for v in dist[4:]):
+            raise FlightFormatError(source, f"distortion_coefficients {dist}: only [k1, k2, p1, p2] are supported "
+                                    "(radial-tangential); a non-zero k3 or higher would be ignored",
+                                    hint="recalibrate with the 4-coefficient radtan model")
+        if dmodel == "none":
+            dist = [0.0] * 4  # the model says the pixels are undistorted, whatever coefficients are listed
         if len(dist) < 4:
             dist = dist + [0.0] * (4 - len(dist))
         T = d.get("T_BS")
