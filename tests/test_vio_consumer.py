@@ -1,5 +1,5 @@
 """A consumer MEMS IMU with no accelerometer calibration in the flight (the usual real flight), through the real
-VIO on a real simulated flight: no false resets, drift within bounds, and the bias learned from the data.
+VIO on a real simulated flight: no false resets, drift within bounds, and the vertical bias learned from the data.
 
 The flight: 160x128 at 10 Hz over a generated map, a noisy JPEG camera (read noise 4 DN, 300 e- full well, quality
 50, 12 ms exposure), and the consumer IMU of the issue (gyro noise 1.7e-4 rad/s/sqrt(Hz), turn-on bias 2e-3 rad/s;
@@ -82,6 +82,8 @@ def test_consumer_imu_without_calibration_tracks_without_resets(flight: Path, us
     # the health check saw every window and held: the flight set its own level
     level = vio.backend.residual_level
     assert level.median_px is not None and level.median_px < level.threshold_px
-    # the accelerometer bias was learned from the data: the estimate is nearer the truth than the zero it started at
+    # the vertical accelerometer bias was learned from the data (against gravity and the range or barometer) from
+    # the zero it started at: measured 0.0594 / 0.0608 for 0.06. The horizontal axes trade off against the tilt
+    # (observable only with attitude changes, measured 0.015-0.08 for 0.05 / -0.04): not asserted
     b = np.asarray(vio._last_kf.bias_acc)
-    assert np.linalg.norm(b - TRUE_ACC_BIAS) < 0.7 * np.linalg.norm(TRUE_ACC_BIAS), b
+    assert abs(b[2] - TRUE_ACC_BIAS[2]) < 0.3 * abs(TRUE_ACC_BIAS[2]), b
