@@ -182,9 +182,11 @@ class Backend:
     # --- lifecycle ----------------------------------------------------------------------------------
     def start(self, t_ns: int, T_odom_body: F64, v_odom: F64, v_sigma: float, tilt_sigma: float,
               bias_gyro: F64, z_ground: float | None, pos_sigma: float = 1e-3, yaw_sigma: float = 1e-3,
-              ground_sigma: float | None = 1.0) -> KfState:
+              ground_sigma: float | None = 1.0, *, bias_acc: F64 | None = None) -> KfState:
         """A new window at ``T_odom_body``. ``z_ground``: the ground height under it (odometry frame) when known;
-        with ``ground_sigma`` (m) it starts the ground chain (``BackendConf.ground_factors``), None: no chain."""
+        with ``ground_sigma`` (m) it starts the ground chain (``BackendConf.ground_factors``), None: no chain.
+        ``bias_acc``: the accelerometer bias the previous window learned (a restart), the prior's mean in place of
+        the calibration's (``ImuConf.acc_bias_prior``) with the same sigma; None: the calibration's."""
         c = self.conf
         self.smoother: gtsam.BatchFixedLagSmoother | gtsam.IncrementalFixedLagSmoother
         if c.backend.smoother is Smoother.BATCH:
@@ -208,6 +210,8 @@ class Backend:
         self.window_residual_px, self._inconsistent = None, 0
         pose = gtsam.Pose3(T_odom_body)
         ba0, ba_sigma = c.imu.acc_bias_prior()
+        if bias_acc is not None:
+            ba0 = tuple(float(x) for x in bias_acc)  # type: ignore[assignment]
         bias = gtsam.imuBias.ConstantBias(np.asarray(ba0, float), np.asarray(bias_gyro, float))
         g = gtsam.NonlinearFactorGraph()
         vals = gtsam.Values()

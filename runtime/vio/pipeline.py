@@ -69,7 +69,7 @@ class VioEstimator:
         self._degraded_since: int | None = None
         self._prev_tracks: FrameTracks | None = None
         # pose, velocity (None: not to be trusted), gyro bias after a reset
-        self._resume: tuple[F64, F64 | None, F64] | None = None
+        self._resume: tuple[F64, F64 | None, F64, F64 | None] | None = None  # ... and the learned accelerometer bias
         self._last_kf_image: NDArray[np.uint8] | None = None
         self._align: FlowAlignment | None = None
         self._reset_times: list[int] = []
@@ -167,7 +167,8 @@ class VioEstimator:
             z_ground = self.backend.z_ground
             try:
                 new_kf = self.backend.start(t_ns, T, v, 1.0, 0.02, kf.bias_gyro, z_ground, 1e-3, 1e-3,
-                                            1.0 if self.backend.ground_chain else None)
+                                            1.0 if self.backend.ground_chain else None,
+                                            bias_acc=self._learned_acc_bias(kf))
                 self.backend.add_initial_tracks(self._prev_tracks)
                 self._last_kf = new_kf
                 self._pim = gtsam.PreintegratedCombinedMeasurements(
@@ -176,10 +177,23 @@ class VioEstimator:
             except BackendError:
                 pass
         if last is not None and kf is not None:
-            self._resume = (T, v if trust_velocity else None, kf.bias_gyro)
+            self._resume = (T, v if trust_velocity else None, kf.bias_gyro, self._learned_acc_bias(kf))
         self.backend.started = False
         self.frontend.reset()
         return VioEstimate(t_ns, T, v, np.eye(6) * 1e2, VioStatus.RESET, False)
+
+    def _learned_acc_bias(self, kf: KfState) -> F64 | None:
+        """The accelerometer bias the failed window had learned, to restart from, when it is plausible (within 3
+        sigmas of the bias prior on every axis); None: restart from the calibration's (or zero).
+
+        Why: without a calibration (the usual real flight) the prior is zero with a consumer chip's spread, and the
+        window learns the bias from the data over its first turns; a restart that went back to zero would throw
+        that away and let the bias absorb scale again while the new window relearns it."""
+        mean, sigma = self.conf.imu.acc_bias_prior()
+        b = np.asarray(kf.bias_acc, float)
+        if not np.isfinite(b).all() or np.abs(b - np.asarray(mean)).max() > 3.0 * sigma:
+            return None
+        return b
 
     def _cam_rotation(self, t0: int, t1: int) -> F64:
         bg = self._last_kf.bias_gyro if self._last_kf is not None else np.zeros(3)
@@ -268,8 +282,9 @@ class VioEstimator:
         rng = self._recent(self._range, t_ns)
         # whether the velocity must be measured afresh (a first start, or a reset that distrusts the last one)
         fresh_v = self._resume is None or self._resume[1] is None
+        ba_resume: F64 | None = None
         if self._resume is not None:
-            T0, v_resume, bg = self._resume
+            T0, v_resume, bg, ba_resume = self._resume
             v_sigma, tilt_sigma, pos_sigma, yaw_sigma = 3.0, c.init.moving_tilt_sigma_rad, 1.0, 0.02
             v0 = v_resume if v_resume is not None else res.v_odom
             if v_resume is None:
@@ -318,7 +333,8 @@ class VioEstimator:
             ground_sigma = c.backend.range_sigma_m
         if baro is not None:
             self._baro0 = baro - float(T0[2, 3])
-        kf = self.backend.start(t_ns, T0, v0, v_sigma, tilt_sigma, bg, z_ground, pos_sigma, yaw_sigma, ground_sigma)
+        kf = self.backend.start(t_ns, T0, v0, v_sigma, tilt_sigma, bg, z_ground, pos_sigma, yaw_sigma, ground_sigma,
+                                bias_acc=ba_resume)
         self.backend.add_initial_tracks(tracks)
         self._last_kf = kf
         self._resume = None
