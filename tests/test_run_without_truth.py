@@ -115,3 +115,19 @@ def test_truth_with_a_bad_origin_or_gnss_runs_and_the_consumers_say_what_they_la
     assert_clean_error(run(world, flight, tmp_path / "ip", "--baseline", "vio-ip", frames=40), "sensor.yaml", "origin")
     # eval scores against gnss0: it names what is wrong with it
     assert_clean_error(foundloc("eval", out, "--flight", flight, "--no-plots"), "gnss0", "latitude")
+
+
+def test_no_calibration_and_no_optional_sensors_never_stop_a_run(world: dict[str, Path], tmp_path: Path) -> None:
+    flight = copy(world["flight"], tmp_path / "flight")
+    imu = flight / "mav0/imu0/sensor.yaml"
+    d = yaml.safe_load(imu.read_text())
+    d.pop("accelerometer_bias", None)
+    imu.write_text(yaml.safe_dump(d))
+    for folder in ("range0", "baro0", "heading0", "gnss0", "gnss_cam0", "state_groundtruth_estimate0"):
+        shutil.rmtree(flight / "mav0" / folder)
+    fl = Flight.open(flight)
+    assert fl.range is None and fl.baro is None and fl.heading is None and fl.groundtruth is None
+    out = tmp_path / "out"
+    r = run(world, flight, out)
+    assert r.exit_code == 0, r.output
+    assert notes(out) == []  # nothing malformed: a flight with less is the normal case

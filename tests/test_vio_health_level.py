@@ -43,11 +43,12 @@ def test_a_growing_residual_fires_at_any_noise_level(scale: float) -> None:
     over the flight's own level, and within a few keyframes of the growth starting."""
     grow = [scale * 0.18 * 1.6**k for k in range(14)]
     r0 = _first_reset(ResidualLevel(BackendConf()), grow, tracking=0.065 * scale)
-    assert r0 is not None and grow[r0] < 12.0 * scale, (r0, grow)
+    # three keyframes after it crosses the threshold (x1.6 each: 4 px x 1.6^3 = 16 px at the clean level)
+    assert r0 is not None and grow[r0] < 16.0 * scale, (r0, grow)
     healthy = [scale * 0.5] * 30
     level = ResidualLevel(BackendConf())
     r1 = _first_reset(level, healthy + grow[3:], tracking=0.065 * scale)
-    assert r1 is not None and r1 - 30 <= 6, r1
+    assert r1 is not None and r1 - 30 <= 8, r1  # x1.6 per keyframe: from 0.74 px to 3 in a row over the floor
 
 
 def test_the_ceiling_bounds_a_flight_that_starts_wrong_and_zero_turns_the_check_off() -> None:

@@ -136,7 +136,7 @@ class BackendConf:
     # 0.16-0.23 px with a noisy JPEG camera); the divergence of tests/test_vio_health.py 0.2 -> 1.6 px in 4 s, 30 px
     # by 11 s. See runtime/vio/health.py.
     max_window_residual_px: float = 20.0  # five landmark gates (max_reproj_px): no healthy window is that far off
-    window_residual_floor_px: float = 2.0
+    window_residual_floor_px: float = 4.0  # the landmark gate (max_reproj_px): a typical residual under it is accepted
     window_residual_ratio: float = 3.0
     window_residual_track_ratio: float = 15.0
     window_residual_history: int = 60  # keyframes (~20-40 s): follows a change of scene or light slowly

@@ -25,7 +25,11 @@ passed the threshold is the ceiling (``max_window_residual_px``: a window that f
 the sensor), so a flight's first windows set its level instead of a constant tuned on our renderer.
 
 Measured (``tests/test_vio_health.py``, 160x128): healthy windows 0.2-0.65 px, the divergence 0.18, 0.46, 0.98,
-1.6, 2.6, 4.0, 6.2 px at 0.8 s keyframes: with these settings it resets 6.4 s in (4 px constant: 8.0 s). A spread
+1.6, 2.6, 4.0, 6.2, 9.6 px at 0.8 s keyframes and resets 8.0 s in. The floor is the landmark gate
+(``max_reproj_px``, 4 px): a typical residual under what a single observation may have is never called inconsistent,
+so on a clean flight the check is as strict as the former 4 px constant, and it rises with a noisier flight's level
+(a floor of 2 px reset that divergence 6.4 s in, but left a healthy window of our matrix, at most 1.74 px, only a
+1.15x margin: a renderer-tuned number again). A spread
 term (median + k MAD) was tried and dropped: on that divergence it learned the growth itself (MAD 1 px after five
 keyframes) and let the window run to 30 px. The history outlives the estimator's resets: it measures the sensor and
 the scene, not a window.
