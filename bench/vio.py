@@ -137,6 +137,7 @@ def _evaluate(cam: PinholeRadTan, conf: Any, events: Iterator[tuple[str, int, An
     n_frames = 0
     t_first: int | None = None
     t_track: int | None = None
+    residuals: list[float] = []  # the window's typical reprojection residual at each keyframe (health check)
     for kind, t, payload in events:
         if kind != "frame":
             vio.feed(kind, t, payload)
@@ -149,6 +150,8 @@ def _evaluate(cam: PinholeRadTan, conf: Any, events: Iterator[tuple[str, int, An
             t_first = t if t_first is None else t_first
             if t_track is None and e.status is VioStatus.TRACKING:
                 t_track = t
+            if e.is_keyframe and vio.backend.window_residual_px is not None:
+                residuals.append(vio.backend.window_residual_px)
             if e.status in (VioStatus.TRACKING, VioStatus.DEGRADED):
                 est.append(e.T_odom_body[:3, 3])
                 gt.append(truth(t))
@@ -158,7 +161,10 @@ def _evaluate(cam: PinholeRadTan, conf: Any, events: Iterator[tuple[str, int, An
                            "tracked_pct": 100.0 * len(est) / max(n_frames, 1),
                            "init_s": (t_track - t_first) * 1e-9 if t_track is not None and t_first is not None
                            else math.inf,
-                           "reasons": [_reason_at(r, t_first) for r in vio.stats.reasons if "reset" in r]}
+                           "reasons": [_reason_at(r, t_first) for r in vio.stats.reasons if "reset" in r],
+                           "res_med_px": float(np.median(residuals)) if residuals else math.nan,
+                           "res_max_px": float(np.max(residuals)) if residuals else math.nan,
+                           "res_thr_px": float(vio.backend.residual_level.threshold_px)}
     if len(est) > 10:
         rep = drift(np.array(est), np.array(gt))
         row.update(dist_m=rep.distance_m, drift_pct=rep.drift_pct, final_pct=rep.final_drift_pct,
@@ -419,7 +425,8 @@ def _flight_truth(fl: Any) -> Any:
 
 def _print(rows: list[dict[str, Any]]) -> None:
     cols = ["route", "condition", "grade", "calib", "alt_m", "mode", "dist_m", "drift_pct", "final_pct", "scale_pct",
-            "local_scale_pct", "resets", "diverged", "target", "init_s", "tracked_pct", "fps", "fps_wall"]
+            "local_scale_pct", "resets", "diverged", "target", "res_med_px", "res_max_px", "res_thr_px", "init_s",
+            "tracked_pct", "fps", "fps_wall"]
     for r in rows:
         r.setdefault("route", r.get("flight", "?"))
         r["target"] = meets_target(r)
@@ -432,6 +439,8 @@ def _print(rows: list[dict[str, Any]]) -> None:
             v = r.get(c, "")
             cells.append(f"{v:>{w[c]}.2f}" if isinstance(v, float) else f"{v!s:>{w[c]}}")
         print(" | ".join(cells))
+    print("res_*_px: the window's typical reprojection residual over the keyframes (median, max) and the health "
+          "check's threshold at the end (runtime/vio/health.py)")
     print(f"target per cell: drift <= {TARGET_DRIFT_PCT['range']:g} % with a rangefinder and no reset or divergence; "
           f"<= {TARGET_DRIFT_PCT['baro']:g} % with the barometer only. A straight leg at constant speed does not "
           "observe the scale without a rangefinder (see runtime/vio/backend.py): baro rows of such routes measure "
