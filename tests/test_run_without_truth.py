@@ -8,7 +8,9 @@ from __future__ import annotations
 import csv
 import json
 import shutil
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pytest
 import yaml
@@ -29,16 +31,16 @@ def world(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     return WORLD_CACHE["w"]
 
 
-def foundloc(*args: object):  # type: ignore[no-untyped-def]
+def foundloc(*args: object) -> Any:
     return runner.invoke(foundloc_app, [str(a) for a in args])
 
 
-def run(world: dict[str, Path], flight: Path, out: Path, *extra: str, frames: int = 12):  # type: ignore[no-untyped-def]
+def run(world: dict[str, Path], flight: Path, out: Path, *extra: str, frames: int = 12) -> Any:
     return foundloc("run", "--pack", world["pack"], "--flight", flight, "--out", out, "--max-frames", frames,
                     "--sync-vpr", "--quiet", *extra)
 
 
-def keep_columns(csv_path: Path, keep: callable) -> list[str]:  # type: ignore[valid-type]
+def keep_columns(csv_path: Path, keep: Callable[[str], bool]) -> list[str]:
     """Rewrite ``csv_path`` with only the columns whose header cell passes ``keep``; the dropped headers."""
     with open(csv_path, newline="") as fh:
         rows = list(csv.reader(fh))
