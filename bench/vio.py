@@ -424,9 +424,9 @@ def _flight_truth(fl: Any) -> Any:
 
 
 def _print(rows: list[dict[str, Any]]) -> None:
-    cols = ["route", "condition", "grade", "calib", "alt_m", "mode", "dist_m", "drift_pct", "final_pct", "scale_pct",
-            "local_scale_pct", "resets", "diverged", "target", "res_med_px", "res_max_px", "res_thr_px", "init_s",
-            "tracked_pct", "fps", "fps_wall"]
+    cols = ["flight", "route", "condition", "grade", "calib", "alt_m", "mode", "dist_m", "drift_pct", "final_pct",
+            "scale_pct", "local_scale_pct", "resets", "diverged", "target", "res_med_px", "res_max_px", "res_thr_px",
+            "init_s", "tracked_pct", "fps", "fps_wall"]
     for r in rows:
         r.setdefault("route", r.get("flight", "?"))
         r["target"] = meets_target(r)
@@ -474,7 +474,8 @@ def _print(rows: list[dict[str, Any]]) -> None:
     # rows saved before the wall clock was recorded (--load-rows) have none
     wall = np.array([r.get("fps_wall", math.nan) for r in rows], float)
     load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
-    print(f"frames/s (estimator on one core, 640x512): CPU time median {np.median(fps):.1f}, min {fps.min():.1f}; "
+    print(f"frames/s (estimator on one core, each flight's resolution): CPU time median {np.median(fps):.1f}, "
+          f"min {fps.min():.1f}; "
           f"wall clock median {np.nanmedian(wall) if np.isfinite(wall).any() else math.nan:.1f} "
           f"(load average now {load}: CPU time, but a loaded machine still slows it)")
 
