@@ -211,6 +211,9 @@ def analyse(out: Path, truth_flight: Path, fault: str, n_frames: int, rc: int, w
 
 
 def main(argv: list[str] | None = None) -> int:
+    from runtime.features.tuning import tune_process
+
+    tune_process()  # process settings of the entry points: OpenMP wait policy, allocator
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--world", type=Path, default=Path("/tmp/foundloc-faults-world"))
     ap.add_argument("--faults", nargs="*", default=FAULTS)

@@ -40,7 +40,7 @@ def rss_mb() -> float:
 
 
 def make_world(d: Path, minutes: float, width: int, height: int, rate: float, workers: int) -> tuple[Path, Path]:
-    from mapbuild.commands.build import run as build
+    from mapbuild.build import run as build
     from mapbuild.simulate import Pattern
     from mapbuild.simulate import run as simulate
     from mapbuild.synthmap import SynthMapConf
@@ -227,6 +227,9 @@ def run_long(pack: Path, flight: Path, out: Path, seg_min: float, minutes: float
 
 
 def main(argv: list[str] | None = None) -> int:
+    from runtime.features.tuning import tune_process
+
+    tune_process()  # process settings of the entry points: OpenMP wait policy, allocator
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=60.0)
     ap.add_argument("--width", type=int, default=256)  # the lowest tested size the VIO tracks (128x96 did not)

@@ -36,7 +36,7 @@ STAGES = ["read", "vio", "fusion+write", "frame_latency", "vpr_query", "vpr_late
 
 def prepare(work: Path, duration_s: float, seed: int) -> tuple[Path, Path]:
     """Map, pack and flight under ``work`` (each made once; the simulator and the pack build are cached)."""
-    from mapbuild.commands.build import run as build
+    from mapbuild.build import run as build
     from mapbuild.simulate import Pattern, Season
     from mapbuild.simulate import run as simulate
     from mapbuild.synthmap import SynthMapConf
@@ -139,6 +139,9 @@ def table(r: dict[str, Any], label: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from runtime.features.tuning import tune_process
+
+    tune_process()  # process settings of the entry points: OpenMP wait policy, allocator
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--work", type=Path, default=REPO / "build" / "realtime", help="cache of map, pack, flight")
     ap.add_argument("--duration", type=float, default=45.0, help="flight length in seconds")

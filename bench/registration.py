@@ -424,6 +424,9 @@ def _table(rows: list[dict[str, object]], cols: list[str]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from runtime.features.tuning import tune_process
+
+    tune_process()  # process settings of the entry points: OpenMP wait policy, allocator
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer trials")
     ap.add_argument("--trials", type=int, default=None)

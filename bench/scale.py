@@ -62,9 +62,9 @@ def _ratio(a: float, b: float) -> str:
 
 # --- 1. build throughput --------------------------------------------------------------------------------
 def bench_build(work: Path, size_m: float) -> dict[str, Any]:
+    from mapbuild import description as describe_cmd
     from mapbuild import distributed, synthmap, tiling
-    from mapbuild.commands import describe as describe_cmd
-    from mapbuild.commands import vocab as vocab_cmd
+    from mapbuild import vocabulary as vocab_cmd
     from runtime.pack import MapPack
     from runtime.vpr.conf import resolve_vpr
 
@@ -314,9 +314,11 @@ def bench_extractor(tile: np.ndarray, n_rep: int, threads: int) -> list[tuple[st
     import torch
 
     from runtime.features import Backend, ExtractorConf, Facet, Precision, random_vit_extractor
-    from runtime.features.fast import FrameExtractor, configure_threads, cosine_fidelity, int8_extractor
+    from runtime.features.fast import cosine_fidelity, int8_extractor
+    from runtime.features.frame import FrameExtractor
+    from runtime.features.tuning import tune_process
 
-    configure_threads(threads)
+    tune_process(threads, interop_threads=1)
     conf = ExtractorConf(backend=Backend.DINO_V1, layer=9, facet=Facet.KEY, input_hw=(224, 298))
     fp32 = random_vit_extractor(conf, "dino_vits8", seed=0)
     bf16 = random_vit_extractor(dataclasses.replace(conf, precision=Precision.BF16), "dino_vits8", seed=0)
@@ -356,9 +358,11 @@ def bench_fast_loop(tile: np.ndarray, work: Path, threads: int) -> dict[str, Any
 
     from runtime.features import Backend, ExtractorConf, Facet, VisionTransformer
     from runtime.features.extractor import KNOWN_ARCHS
-    from runtime.features.fast import FrameExtractor, configure_threads, shared_extractor
+    from runtime.features.fast import shared_extractor
+    from runtime.features.frame import FrameExtractor
+    from runtime.features.tuning import tune_process
 
-    configure_threads(threads)
+    tune_process(threads, interop_threads=1)
     torch.manual_seed(0)
     ckpt = work / "vits8-random.pth"
     torch.save(VisionTransformer(KNOWN_ARCHS["dino_vits8"]).state_dict(), ckpt)
@@ -401,6 +405,9 @@ def _rss() -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from runtime.features.tuning import tune_process
+
+    tune_process()  # process settings of the entry points: OpenMP wait policy, allocator
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--threads", type=int, default=2)

@@ -84,6 +84,9 @@ class Spec:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from runtime.features.tuning import tune_process
+
+    tune_process()  # process settings of the entry points: OpenMP wait policy, allocator
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--pack", type=Path, help="any map pack (its bounds and tile ids are used)")
     ap.add_argument("--minutes", type=float, default=60.0)
@@ -93,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
         args.minutes = 15.0
     with tempfile.TemporaryDirectory() as d:
         if args.pack is None:
-            from mapbuild.commands.build import run as build
+            from mapbuild.build import run as build
             from mapbuild.synthmap import SynthMapConf
             from mapbuild.synthmap import run as synth
 

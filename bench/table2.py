@@ -117,6 +117,9 @@ def markdown(results: dict[str, dict[str, list[np.ndarray]]]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from runtime.features.tuning import tune_process
+
+    tune_process()  # process settings of the entry points: OpenMP wait policy, allocator
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="short flights, one seed (a few minutes)")
     ap.add_argument("--map", type=Path, default=None, help="orthophoto GeoTIFF (default: a generated one)")
@@ -131,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     cols = [c for c in a.columns.split(",") if c]
     a.work = a.work or REPO / "build" / ("table2-quick" if a.quick else "table2")
     a.work.mkdir(parents=True, exist_ok=True)
-    from mapbuild.commands.build import run as build
+    from mapbuild.build import run as build
 
     ortho = ensure_map(a.work, a.map, 1000.0 if a.quick else 1500.0)
     pack = build([ortho], a.work / "map.fpack", tile_preset="quick", quiet=True)

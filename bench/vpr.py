@@ -289,6 +289,9 @@ def _overlap(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from runtime.features.tuning import tune_process
+
+    tune_process(omp_passive=False)  # the allocator; this bench sets OMP_WAIT_POLICY per child process itself
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--threads", type=int, default=2)

@@ -57,6 +57,9 @@ app.command("export-onnx")(export_onnx_cmd.export_onnx)
 
 
 def main() -> None:
+    from runtime.features.tuning import tune_process
+
+    tune_process()  # process settings (OpenMP wait policy, allocator): the entry point's, before torch loads
     run_app(app, "mapbuild")
 
 

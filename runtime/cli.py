@@ -45,6 +45,9 @@ app.add_typer(pack_cmd.app, name="pack")
 
 
 def main() -> None:
+    from runtime.features.tuning import tune_process
+
+    tune_process()  # process settings (OpenMP wait policy, allocator): the entry point's, before torch loads
     run_app(app, "foundloc")
 
 

@@ -11,7 +11,8 @@ import torch.nn.functional as F  # noqa: N812 - the torch idiom
 
 from runtime.features import Backend, ExtractorConf, Facet, Precision
 from runtime.features.extractor import ViTExtractor
-from runtime.features.fast import FrameExtractor, int8_extractor
+from runtime.features.fast import int8_extractor
+from runtime.features.frame import FrameExtractor
 from runtime.features.packed import PackedViT, packed_available
 from tests.test_features_vit import V1, V2, V2_REG, random_vit
 
@@ -38,6 +39,8 @@ def test_packed_facet_equals_the_plain_model(arch: object, facet: Facet) -> None
         # fp32: the same sums in another order (and LayerScale folded into the weights)
         torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4)
     model.set_stride(None)
+    if not packed_available(torch.bfloat16):  # oneDNN packs bf16 only with AVX-512 BW/VL/DQ or AVX-NE-CONVERT
+        return
     m16 = model.to(torch.bfloat16)
     x16 = torch.randn(2, 3, 20, 28).to(torch.bfloat16)
     with torch.inference_mode():
@@ -67,7 +70,9 @@ def test_extractor_runs_packed_by_default_and_plain_on_request() -> None:
         packed = ViTExtractor(conf, random_vit(V1, seed=3), weights_sha256="x")
         plain = ViTExtractor(dataclasses.replace(conf, packed=False), random_vit(V1, seed=3), weights_sha256="x")
         a, b = packed(img), plain(img)  # one image: the FrameExtractor path
-        assert packed.packed and not plain.packed
+        dtype = torch.bfloat16 if precision is Precision.BF16 else torch.float32
+        # bf16 weights pack only on CPUs with AVX-512 BW/VL/DQ or AVX-NE-CONVERT: elsewhere the plain model runs
+        assert packed.packed == packed_available(dtype) and not plain.packed
         np.testing.assert_allclose(a, b, rtol=tol, atol=tol)
         two = packed.extract_batch([img, img[::-1].copy()])  # a batch: the allocating path, also packed
         np.testing.assert_allclose(two[0], a, rtol=tol, atol=tol)

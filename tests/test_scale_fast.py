@@ -1,21 +1,19 @@
-"""The onboard extractor loop (runtime.features.fast): same features through the buffered frame path,
-bf16 and int8 fidelity to fp32, one model per process, thread settings."""
+"""The onboard extractor loop: same features through the buffered frame path (runtime.features.frame),
+bf16 and int8 fidelity to fp32 and one model per process (runtime.features.fast), process settings applied
+by tune_process and never by making an extractor (runtime.features.tuning)."""
 
 from __future__ import annotations
 
 import dataclasses
 
 import numpy as np
+import pytest
 import torch
 
-from runtime.features import Backend, ExtractorConf, Facet, Precision, random_vit_extractor
-from runtime.features.fast import (
-    FrameExtractor,
-    configure_threads,
-    cosine_fidelity,
-    int8_extractor,
-    shared_extractor,
-)
+from runtime.errors import ConfigError
+from runtime.features import Backend, ExtractorConf, Facet, Precision, random_vit_extractor, tuning
+from runtime.features.fast import cosine_fidelity, int8_extractor, shared_extractor
+from runtime.features.frame import FrameExtractor
 
 CONF = ExtractorConf(backend=Backend.DINO_V1, layer=3, facet=Facet.KEY, input_hw=(64, 80))
 
@@ -64,21 +62,34 @@ def test_one_model_per_process_and_threads() -> None:
     assert a is b and shared_extractor(ExtractorConf(input_hw=(96, 96))) is not a
     before = torch.get_num_threads()
     try:
-        assert configure_threads(1) == 1 and torch.get_num_threads() == 1
+        assert tuning.tune_process(1, retain_memory=False).threads == 1 and torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(before)
+    with pytest.raises(ConfigError, match="threads"):
+        tuning.tune_process(0)
+
+
+def test_making_an_extractor_leaves_the_process_alone() -> None:
+    """Threads and the allocator are the entry point's (tune_process), not a side effect of an extractor."""
+    before = torch.get_num_threads()
+    other = 1 if before != 1 else 2
+    retained = tuning._retained
+    ex = random_vit_extractor(dataclasses.replace(CONF, threads=other), "dino_vits16")
+    ex(_image())
+    assert torch.get_num_threads() == before
+    assert tuning._retained is retained
 
 
 _FAULTS = """
 import resource, sys
 import numpy as np
 import torch
-import runtime.features.fast as fast
 from runtime.features import Backend, ExtractorConf, Facet, Precision, random_vit_extractor
+from runtime.features.tuning import tune_process
 
 torch.set_num_threads(1)
-if sys.argv[1] == "plain":
-    fast._retained = False  # as if already tried and not in force: the allocator is left as it is
+if sys.argv[1] == "tuned":
+    assert tune_process().retained_memory
 conf = ExtractorConf(backend=Backend.DINO_V1, layer=9, facet=Facet.KEY, input_hw=(224, 298),
                      precision=Precision.BF16)
 ex = random_vit_extractor(conf, "dino_vits8")
@@ -92,10 +103,11 @@ print((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - r0) / 5)
 """
 
 
-def test_extractors_keep_freed_activation_memory_mapped() -> None:
+def test_tuned_process_keeps_freed_activation_memory_mapped() -> None:
     """The paper's ViT-S/8 setting, bf16: without ``retain_freed_memory`` glibc maps large activations fresh
     from the kernel (a minor page fault per zero-filled 4 kB page) and returns them on free or trims them
-    off the heap; with it (every ViT extractor applies it) the frame reuses the process's pages."""
+    off the heap; with it (``tune_process``, which the entry points call) the frame reuses the process's
+    pages."""
     import subprocess
     import sys
     from pathlib import Path
@@ -107,6 +119,6 @@ def test_extractors_keep_freed_activation_memory_mapped() -> None:
                              check=True)
         return float(out.stdout.split()[-1])
 
-    plain, retained = faults("plain"), faults("extractor")
+    plain, retained = faults("plain"), faults("tuned")
     assert plain > 1000, plain  # measured 4255-5091 faults per frame (one thread), 17-20 MB of fresh pages
     assert retained < plain / 10, (plain, retained)  # measured 0-78

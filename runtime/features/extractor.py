@@ -1,127 +1,69 @@
 """Dense local feature extractors: image (HxWx3 uint8 RGB) -> (patches x channels) float32.
 
-Two backends behind one interface (:class:`Extractor`):
+Three implementations of one interface (:class:`~runtime.features.base.Extractor`), made by
+:func:`make_extractor`:
 
-* :class:`ViTExtractor` - one facet of one layer of a DINO / DINOv2 ViT (AnyLoc; FoundLoc Sec. III-B).
+* :class:`ViTExtractor` - one facet of one layer of a DINO / DINOv2 ViT (AnyLoc; FoundLoc Sec. III-B),
+  run by the forward :func:`~runtime.features.forward.select_forward` picks once (eager, packed, compiled).
+* :class:`~runtime.features.onnx_backend.OnnxExtractor` - the same ViT exported to ONNX and run by
+  onnxruntime, for boards where torch is too heavy (``make_extractor(conf, onnx_model=PATH)``).
 * :class:`RootSiftExtractor` - dense RootSIFT (Arandjelovic & Zisserman 2012) on a regular grid with OpenCV,
   the weights-free default so the product works with nothing downloaded. It is much weaker across
-  season/style changes than DINO features (it is a gradient histogram, not a learned descriptor), see README.
+  season/style changes than DINO features (it is a gradient histogram, not a learned descriptor; see
+  docs/design/vpr.md).
 
-Every extractor has an :attr:`identity`: the settings that change what the features mean. A map pack
-records it; descriptors of a query are only comparable with the pack's when the identities agree
-(:func:`check_identity` raises :class:`~runtime.errors.ExtractorMismatchError` otherwise).
+Making an extractor changes nothing outside it: thread counts and the allocator are process settings,
+applied by the entry points (:func:`runtime.features.tuning.tune_process`).
 """
 
 from __future__ import annotations
 
-import enum
-import logging
 import threading
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
-from typing import Any, Protocol
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from runtime.errors import ConfigError, ExtractorMismatchError
-from runtime.features.vit import KNOWN_ARCHS, Facet, VisionTransformer, load_vit
+from runtime.errors import ConfigError
+from runtime.features.base import (
+    IDENTITY_KEYS,
+    IMAGENET_MEAN,
+    IMAGENET_STD,
+    Backend,
+    Extractor,
+    ExtractorConf,
+    Facet,
+    ForwardKind,
+    Precision,
+    check_identity,
+    resize_rgb,
+)
+from runtime.features.forward import CompiledForward, Forward, select_forward
+from runtime.features.frame import FrameExtractor
+from runtime.features.vit import KNOWN_ARCHS, VisionTransformer, load_vit
 
 F32 = NDArray[np.float32]
 U8 = NDArray[np.uint8]
 
-log = logging.getLogger(__name__)
-
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
-
-
-class Backend(enum.Enum):
-    ROOTSIFT = "rootsift"
-    DINO_V1 = "dino-v1"
-    DINO_V2 = "dinov2"
-
-
-class Precision(enum.Enum):
-    FP32 = "fp32"
-    BF16 = "bf16"
-
-
-@dataclass(frozen=True)
-class ExtractorConf:
-    """What to extract. ``input_hw`` is the (height, width) every image is resized to before extraction."""
-
-    backend: Backend = Backend.ROOTSIFT
-    weights: str | None = None  # registered name (``mapbuild weights add``) or a checkpoint path
-    arch: str | None = None  # a name in KNOWN_ARCHS; None reads the architecture off the checkpoint
-    layer: int = 9  # 0-indexed block
-    facet: Facet = Facet.KEY
-    input_hw: tuple[int, int] = (128, 128)
-    stride: int | None = None  # patch stride override; None = patch size
-    precision: Precision = Precision.FP32
-    threads: int | None = None  # torch intra-op threads; None leaves torch's setting
-    # oneDNN pre-packed weights with fused bias/GELU/residual epilogues (runtime.features.packed); off only
-    # to save the second copy of the linear weights on a board short of memory. Same features up to rounding.
-    packed: bool = True
-    # torch.compile (inductor, frozen weights) of the one-image path instead of the packed model: on this
-    # project's 2-core CPU it measures within a few percent of the packed path (bench/vpr.py), compiles on the
-    # first frame (tens of seconds; cached on disk by torch) and falls back, with a warning, where it cannot
-    # (no C++ compiler on the board).
-    compile: bool = False
-    mean: tuple[float, float, float] = IMAGENET_MEAN
-    std: tuple[float, float, float] = IMAGENET_STD
-    sift_step: int = 8  # grid step of dense RootSIFT, pixels of the resized image
-    sift_sizes: tuple[float, ...] = (
-        12.0,
-    )  # OpenCV keypoint sizes; the descriptor window is 6x this (one descriptor per size and grid point)
-
-
-# Keys of the identity that must agree between a pack and a query (precision and threads may differ:
-# bf16 features are the fp32 ones up to rounding).
-IDENTITY_KEYS = ("backend", "weights_sha256", "arch", "layer", "facet", "input_hw", "normalisation", "stride")
-
-
-class Extractor(Protocol):
-    conf: ExtractorConf
-
-    @property
-    def dim(self) -> int: ...
-
-    @property
-    def identity(self) -> dict[str, Any]: ...
-
-    @property
-    def positions(self) -> NDArray[np.float64]:
-        """(N, 2) pixel (x, y) centres of the features in the ``input_hw`` image, in output order."""
-        ...
-
-    @property
-    def support_px(self) -> int:
-        """Side of the square of input pixels a feature describes (for masking invalid areas)."""
-        ...
-
-    def __call__(self, image: U8) -> F32: ...
-
-    def extract_batch(self, images: Sequence[U8]) -> list[F32]: ...
-
-
-def _resize(image: U8, hw: tuple[int, int]) -> U8:
-    if image.ndim != 3 or image.shape[2] not in (3, 4):
-        raise ConfigError("image", f"expected an HxWx3 RGB array, got shape {image.shape}")
-    image = image[..., :3]
-    h, w = hw
-    if image.shape[:2] == (h, w):
-        return np.ascontiguousarray(image)
-    shrink = image.shape[0] > h or image.shape[1] > w
-    return np.asarray(cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR), np.uint8)
-
 
 class ViTExtractor:
-    """Facet ``conf.facet`` of block ``conf.layer`` of a DINO ViT, CLS dropped, as (patches, C) float32."""
+    """Facet ``conf.facet`` of block ``conf.layer`` of a DINO ViT, CLS dropped, as (patches, C) float32.
 
-    def __init__(self, conf: ExtractorConf, model: VisionTransformer, *, weights_sha256: str | None) -> None:
+    ``forward`` is the network's runner; None picks it from ``conf`` (:func:`select_forward`). A one-image
+    call takes the buffered frame path (:mod:`runtime.features.frame`) unless another thread holds it."""
+
+    def __init__(
+        self,
+        conf: ExtractorConf,
+        model: VisionTransformer,
+        *,
+        weights_sha256: str | None,
+        forward: Forward | None = None,
+    ) -> None:
         self.conf = conf
         self.model = model.eval()
         if not 0 <= conf.layer < model.arch.depth:
@@ -132,28 +74,24 @@ class ViTExtractor:
             )
         self.model.set_stride(conf.stride)
         self.weights_sha256 = weights_sha256
-        if conf.threads:
-            torch.set_num_threads(conf.threads)
-        from runtime.features.fast import retain_freed_memory
-
-        retain_freed_memory()  # no fresh zeroed pages for every activation of every frame (see there)
         self._dtype = torch.bfloat16 if conf.precision is Precision.BF16 else torch.float32
         # Cast once; blocks past the layer are never run, so drop them to save memory and load time.
         self.model.blocks = self.model.blocks[: conf.layer + 1]
         self.model.to(self._dtype)
         self._mean = torch.tensor(conf.mean, dtype=torch.float32).view(1, 3, 1, 1)
         self._std = torch.tensor(conf.std, dtype=torch.float32).view(1, 3, 1, 1)
-        self._compiled: Callable[[torch.Tensor], torch.Tensor] | None = None
-        self._compile_failed = False
-        self._frame: Any = None  # runtime.features.fast.FrameExtractor, made on the first one-image call
+        self._forward = forward if forward is not None else select_forward(self.model, conf)
+        self._frame = FrameExtractor(self)
         self._frame_lock = threading.Lock()
-        self._packed: Callable[[torch.Tensor], torch.Tensor] | None = None
-        self._packed_tried = False
-        self._packed_lock = threading.Lock()
 
     @property
     def dim(self) -> int:
         return self.model.arch.embed_dim
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """The model's (and its input's) dtype."""
+        return self._dtype
 
     @property
     def grid_hw(self) -> tuple[int, int]:
@@ -186,71 +124,43 @@ class ViTExtractor:
     def support_px(self) -> int:
         return self.model.arch.patch_size
 
-    def _tensor(self, images: Sequence[U8]) -> torch.Tensor:
-        arr = np.stack([_resize(im, self.conf.input_hw) for im in images])
-        x = torch.from_numpy(arr).permute(0, 3, 1, 2).float().div_(255.0)
-        return ((x - self._mean) / self._std).to(self._dtype)
-
-    def _facet(self, x: torch.Tensor) -> torch.Tensor:
-        return self.model.facet(x, self.conf.layer, self.conf.facet)
-
-    def _packed_model(self) -> Callable[[torch.Tensor], torch.Tensor] | None:
-        """The packed inference copy (built on first use), or None where it does not apply."""
-        if not self._packed_tried:
-            with self._packed_lock:
-                if not self._packed_tried:
-                    from runtime.features.packed import PackedViT, packed_available
-
-                    # A quantised copy (int8_extractor) has no plain Linear weights to pack.
-                    linears = [m for m in self.model.modules() if "Linear" in type(m).__name__]
-                    plain = all(type(m) is torch.nn.Linear for m in linears)
-                    if self.conf.packed and plain and packed_available():
-                        self._packed = PackedViT(self.model, self.conf.layer, self.conf.facet)
-                    self._packed_tried = True
-        return self._packed
+    @property
+    def forward_kind(self) -> ForwardKind:
+        """Which forward runs the network (chosen when the extractor was made)."""
+        return self._forward.kind
 
     @property
     def packed(self) -> bool:
-        """Whether the extractor runs the packed model (False before the first image or where unavailable)."""
-        return self._packed is not None
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """The facet of a normalised input batch (call under ``torch.inference_mode``). One-image batches
-        take the compiled path when ``conf.compile`` (batches of other sizes would each recompile); otherwise
-        the packed model (``conf.packed``, where this torch has the oneDNN ops), else the plain one."""
-        if self.conf.compile and x.shape[0] == 1 and not self._compile_failed:
-            if self._compiled is None:
-                self._compiled = torch.compile(self._facet, dynamic=False, options={"freezing": True})
-            try:
-                return self._compiled(x)
-            except Exception as exc:  # noqa: BLE001 - any compiler failure leaves the eager model, which works
-                self._compile_failed = True
-                log.warning("torch.compile of the extractor failed (%s: %s); running it eagerly",
-                            type(exc).__name__, str(exc).splitlines()[0] if str(exc) else "")
-        packed = self._packed_model()
-        if packed is not None:
-            return packed(x)
-        return self._facet(x)
+        """Whether the network runs with packed weights (directly, or as the compiled path's fallback)."""
+        f = self._forward
+        return f.kind is ForwardKind.PACKED or (
+            isinstance(f, CompiledForward) and f.fallback.kind is ForwardKind.PACKED
+        )
 
     @property
     def compiled(self) -> bool:
         """Whether the one-image path runs compiled (False before the first frame or after a fallback)."""
-        return self._compiled is not None and not self._compile_failed
+        return isinstance(self._forward, CompiledForward) and self._forward.compiled
+
+    def _tensor(self, images: Sequence[U8]) -> torch.Tensor:
+        arr = np.stack([resize_rgb(im, self.conf.input_hw) for im in images])
+        x = torch.from_numpy(arr).permute(0, 3, 1, 2).float().div_(255.0)
+        return ((x - self._mean) / self._std).to(self._dtype)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """The facet of a normalised input batch (call under ``torch.inference_mode``)."""
+        return self._forward(x)
 
     def extract_batch(self, images: Sequence[U8]) -> list[F32]:
         if len(images) == 1 and self._frame_lock.acquire(blocking=False):
-            # The onboard per-keyframe query: preallocated input buffers (runtime.features.fast), no per-frame
-            # input allocation; a second thread meanwhile takes the allocating path below.
+            # The onboard per-keyframe query: preallocated input buffers, no per-frame input allocation;
+            # a second thread meanwhile takes the allocating path below.
             try:
-                if self._frame is None:
-                    from runtime.features.fast import FrameExtractor
-
-                    self._frame = FrameExtractor(self)
                 return [self._frame(images[0])]
             finally:
                 self._frame_lock.release()
         with torch.inference_mode():
-            out = self.forward(self._tensor(images))
+            out = self._forward(self._tensor(images))
         arr = out.float().numpy()
         return [np.ascontiguousarray(a) for a in arr]
 
@@ -305,7 +215,7 @@ class RootSiftExtractor:
         }
 
     def __call__(self, image: U8) -> F32:
-        grey = cv2.cvtColor(_resize(image, self.conf.input_hw), cv2.COLOR_RGB2GRAY)
+        grey = cv2.cvtColor(resize_rgb(image, self.conf.input_hw), cv2.COLOR_RGB2GRAY)
         kps, desc = self._sift.compute(grey, self._kps)
         if desc is None or len(kps) != len(self._kps):  # positions must stay aligned with rows
             raise ConfigError("sift_sizes", f"OpenCV kept {len(kps)} of {len(self._kps)} grid keypoints")
@@ -317,8 +227,13 @@ class RootSiftExtractor:
         return [self(im) for im in images]
 
 
-def make_extractor(conf: ExtractorConf) -> Extractor:
-    """Build the extractor ``conf`` describes, loading (strictly) and hashing its checkpoint."""
+def make_extractor(conf: ExtractorConf, *, onnx_model: str | Path | None = None) -> Extractor:
+    """Build the extractor ``conf`` describes, loading (strictly) and hashing its checkpoint; with
+    ``onnx_model``, that ``mapbuild export-onnx`` model run by onnxruntime instead of the torch one."""
+    if onnx_model is not None:
+        from runtime.features.onnx_backend import OnnxExtractor
+
+        return OnnxExtractor(onnx_model, threads=conf.threads)
     if conf.backend is Backend.ROOTSIFT:
         return RootSiftExtractor(conf)
     from runtime.features.weights import resolve_weights
@@ -327,7 +242,7 @@ def make_extractor(conf: ExtractorConf) -> Extractor:
         raise ConfigError(
             "weights",
             f"backend {conf.backend.value} needs a checkpoint",
-            hint="`mapbuild weights add NAME PATH` then pass --weights NAME",
+            hint="register one with `mapbuild weights add NAME PATH` and name it in the configuration",
         )
     path, sha = resolve_weights(conf.weights)
     model = load_vit(path, arch=conf.arch)
@@ -349,23 +264,19 @@ def random_vit_extractor(conf: ExtractorConf, arch: str = "dino_vits8", seed: in
     return ViTExtractor(conf, model, weights_sha256=f"random-seed{seed}")
 
 
-def check_identity(pack_identity: dict[str, Any], query_identity: dict[str, Any], *, where: str = "pack") -> None:
-    """Raise :class:`ExtractorMismatchError` naming every setting that differs."""
-    diffs = [
-        f"{k}: {where} {pack_identity.get(k)!r} vs query {query_identity.get(k)!r}"
-        for k in IDENTITY_KEYS + ("sizes",)
-        if _norm(pack_identity.get(k)) != _norm(query_identity.get(k))
-    ]
-    if diffs:
-        raise ExtractorMismatchError(
-            "query extractor differs from the one that described the map: " + "; ".join(diffs),
-            hint="describe queries with the pack's own extractor (Retriever.from_pack) or rebuild the pack",
-        )
-
-
-def _norm(v: Any) -> Any:
-    if isinstance(v, (list, tuple)):
-        return [_norm(x) for x in v]
-    if isinstance(v, dict):
-        return {k: _norm(x) for k, x in v.items()}
-    return v
+__all__ = [
+    "IDENTITY_KEYS",
+    "IMAGENET_MEAN",
+    "IMAGENET_STD",
+    "Backend",
+    "Extractor",
+    "ExtractorConf",
+    "Facet",
+    "ForwardKind",
+    "Precision",
+    "RootSiftExtractor",
+    "ViTExtractor",
+    "check_identity",
+    "make_extractor",
+    "random_vit_extractor",
+]

@@ -7,7 +7,8 @@ positions stored in the model's metadata. :class:`OnnxExtractor` runs it with on
 the :class:`~runtime.features.extractor.Extractor` protocol with the *same identity*, so
 ``Retriever.from_pack(pack, extractor=OnnxExtractor(path))`` accepts it for a pack described with the
 torch model and refuses it for any other pack. Preprocessing (resize, ImageNet normalisation) is the
-torch extractor's, in numpy. onnxruntime is imported only when a model is opened (optional dependency).
+torch extractor's, in numpy: running an export needs neither torch nor the checkpoint. onnxruntime is
+imported only when a model is opened (optional dependency).
 """
 
 from __future__ import annotations
@@ -15,13 +16,16 @@ from __future__ import annotations
 import json
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from runtime.errors import ConfigError, ExtractorMismatchError, WeightsError
-from runtime.features.extractor import ExtractorConf, ViTExtractor, _resize, check_identity
+from runtime.features.base import ExtractorConf, ForwardKind, check_identity, resize_rgb
+
+if TYPE_CHECKING:
+    from runtime.features.extractor import ViTExtractor
 
 F32 = NDArray[np.float32]
 U8 = NDArray[np.uint8]
@@ -112,6 +116,10 @@ class OnnxExtractor:
         return self._dim
 
     @property
+    def forward_kind(self) -> ForwardKind:
+        return ForwardKind.ONNX
+
+    @property
     def identity(self) -> dict[str, Any]:
         return dict(self._identity)
 
@@ -124,7 +132,7 @@ class OnnxExtractor:
         return self._support
 
     def extract_batch(self, images: Sequence[U8]) -> list[F32]:
-        arr = np.stack([_resize(im, self.conf.input_hw) for im in images]).astype(np.float32)
+        arr = np.stack([resize_rgb(im, self.conf.input_hw) for im in images]).astype(np.float32)
         x = (arr.transpose(0, 3, 1, 2) / 255.0 - self._mean) / self._std
         out = self._session.run(["features"], {"image": np.ascontiguousarray(x, np.float32)})[0]
         return [np.ascontiguousarray(a, np.float32) for a in out]
@@ -133,16 +141,16 @@ class OnnxExtractor:
         return self.extract_batch([image])[0]
 
 
-def open_for_pack(path: str | Path, pack: Any, *, option: str = "--onnx", threads: int | None = None) -> OnnxExtractor:
-    """:class:`OnnxExtractor` for ``path``, refused (:class:`ExtractorMismatchError` naming ``option``) unless
-    it was exported from the extractor that described ``pack`` (a :class:`runtime.pack.MapPack`)."""
+def open_for_pack(path: str | Path, pack: Any, *, threads: int | None = None) -> OnnxExtractor:
+    """:class:`OnnxExtractor` for ``path``, refused (:class:`ExtractorMismatchError`) unless it was exported
+    from the extractor that described ``pack`` (a :class:`runtime.pack.MapPack`)."""
     ex = OnnxExtractor(path, threads=threads)
     dst = pack.require_stage("describe", hint="run `mapbuild describe PACK`")
     try:
         check_identity(dst["extractor"], ex.identity)
     except ExtractorMismatchError as exc:
         raise ExtractorMismatchError(
-            f"{option} {path}: the model is not the extractor that described {pack.path} ({exc.message})",
+            f"ONNX model {path}: not the extractor that described {pack.path} ({exc.message})",
             hint=f"export the pack's own extractor: mapbuild export-onnx MODEL.onnx --pack {pack.path}",
         ) from None
     return ex

@@ -18,8 +18,8 @@ log-sum-exp gives ``Z + p``, so the output is rescaled by ``(Z + p) / Z`` (``_at
 
 Same facet as :meth:`runtime.features.vit.VisionTransformer.facet` up to rounding (tested: cosine
 >= 0.9999 per patch in bf16, 1e-5 relative in fp32). :func:`packed_available` says whether this torch
-build has the ops; :class:`~runtime.features.extractor.ViTExtractor` falls back to the plain model where it
-does not. The packed weights are a second copy of the linear weights (42 MB for ViT-S/8 in bf16, 2.2 GB for
+build has the ops for a dtype; :func:`runtime.features.forward.select_forward` takes the plain model where
+it does not. The packed weights are a second copy of the linear weights (42 MB for ViT-S/8 in bf16, 2.2 GB for
 ViT-g/14): ``ExtractorConf(packed=False)`` keeps one copy on a board short of memory.
 """
 
@@ -33,7 +33,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F  # noqa: N812 - the torch idiom
 
-from runtime.features.vit import Block, Facet, LayerScale, Mlp, SwiGLU, VisionTransformer
+from runtime.features.base import Facet, ForwardKind
+from runtime.features.vit import Block, LayerScale, Mlp, SwiGLU, VisionTransformer
 
 log = logging.getLogger(__name__)
 
@@ -45,16 +46,18 @@ _MIN_KEEP = 1e-3
 
 
 @functools.cache
-def packed_available() -> bool:
-    """Whether this torch has oneDNN's packed linear ops (and they run here): checked once per process."""
+def packed_available(dtype: torch.dtype = torch.float32) -> bool:
+    """Whether this torch has oneDNN's packed linear ops and they run here for weights of ``dtype``: checked
+    once per process and dtype (oneDNN packs bf16 weights only on CPUs with AVX-512 BW/VL/DQ or AVX-NE-CONVERT)."""
     try:
         if not torch.backends.mkldnn.is_available():
             return False
-        w = torch.ops.mkldnn._reorder_linear_weight(torch.ones(4, 8), 2)
-        y = torch.ops.mkldnn._linear_pointwise(torch.ones(2, 8), w, torch.zeros(4), "none", [], "")
-        return bool(torch.allclose(y, torch.full((2, 4), 8.0)))
+        w = torch.ops.mkldnn._reorder_linear_weight(torch.ones(4, 8, dtype=dtype), 2)
+        x, b = torch.ones(2, 8, dtype=dtype), torch.zeros(4, dtype=dtype)
+        y = torch.ops.mkldnn._linear_pointwise(x, w, b, "none", [], "")
+        return bool(torch.allclose(y.float(), torch.full((2, 4), 8.0)))
     except (AttributeError, RuntimeError) as exc:  # ops missing from the build, or no oneDNN kernel here
-        log.info("oneDNN packed linear ops unavailable (%s); the ViT runs unpacked", exc)
+        log.info("oneDNN packed linear ops unavailable for %s (%s); the ViT runs unpacked", dtype, exc)
         return False
 
 
@@ -155,6 +158,8 @@ class _PackedBlock:
 
 class PackedViT:
     """The facet of block ``layer`` of ``model`` (see the module docstring); ``model`` stays usable."""
+
+    kind = ForwardKind.PACKED
 
     def __init__(self, model: VisionTransformer, layer: int, facet: Facet) -> None:
         self.model = model  # patch embedding, position embeddings and norms are shared, not copied

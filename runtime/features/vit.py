@@ -32,6 +32,7 @@ import torch.nn.functional as F  # noqa: N812 - the torch idiom
 from torch import nn
 
 from runtime.errors import WeightsError
+from runtime.features.base import Facet
 
 
 class Release(enum.Enum):
@@ -39,13 +40,6 @@ class Release(enum.Enum):
 
     DINO_V1 = "dino-v1"
     DINO_V2 = "dinov2"
-
-
-class Facet(enum.Enum):
-    QUERY = "query"
-    KEY = "key"
-    VALUE = "value"
-    TOKEN = "token"
 
 
 class Ffn(enum.Enum):

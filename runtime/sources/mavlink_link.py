@@ -13,9 +13,6 @@ from typing import Any
 
 from runtime.errors import ConfigError
 
-# pymavlink picks the wire protocol from the environment when its dialect module is first loaded.
-os.environ.setdefault("MAVLINK20", "1")
-
 DEFAULT_BAUD = 921600
 NETWORK_PREFIXES = ("udpout:", "udpin:", "udp:", "udpbcast:", "tcp:", "tcpin:")
 
@@ -28,6 +25,9 @@ MAV_STATE_ACTIVE = 4
 
 
 def mavutil() -> Any:
+    """pymavlink's ``mavutil`` speaking MAVLink 2. pymavlink picks the wire protocol from the environment when
+    its dialect module is loaded, so the variable is set here, just before, rather than at import time."""
+    os.environ.setdefault("MAVLINK20", "1")
     from pymavlink import mavutil as mu
 
     if getattr(mu, "mavlink", None) is None or mu.mavlink.WIRE_PROTOCOL_VERSION != "2.0":
