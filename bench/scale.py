@@ -1,4 +1,4 @@
-"""Scale and speed (issue 8): distributed build throughput, retrieval latency/recall/memory vs pack size,
+"""Scale and speed: distributed build throughput, retrieval latency/recall/memory vs pack size,
 and the onboard extractor loop. Every table gives the figure, its anchor and the ratio, measured in this run.
 
     python bench/scale.py            # full: packs up to 625,000 tiles (several minutes)

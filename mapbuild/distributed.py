@@ -82,12 +82,12 @@ def cluster(
     threads_per_worker: int = 1,
     connect_timeout_s: float = 15.0,
 ) -> Iterator[Any]:
-    """A ``distributed.Client`` for ``--scheduler`` or a fresh ``LocalCluster`` of ``--workers`` workers;
-    ``None`` (build in process) when neither is given."""
+    """A ``distributed.Client`` for the cluster at ``scheduler`` or a fresh ``LocalCluster`` of ``workers``
+    worker processes; ``None`` (build in process) when neither is given."""
     if scheduler and workers is not None:
-        raise ConfigError("--workers", "give either --scheduler (an existing cluster) or --workers (a local one)")
+        raise ConfigError("workers", "give either a scheduler (an existing cluster) or a worker count (a local one)")
     if workers is not None and workers < 1:
-        raise ConfigError("--workers", f"must be >= 1, got {workers}")
+        raise ConfigError("workers", f"must be >= 1, got {workers}")
     if not scheduler and not workers:
         yield None
         return
@@ -98,9 +98,9 @@ def cluster(
             client = Client(scheduler, timeout=f"{connect_timeout_s}s")
         except (OSError, TimeoutError) as exc:
             raise ConfigError(
-                "--scheduler",
+                "scheduler",
                 f"cannot reach the Dask scheduler at {scheduler} ({exc})",
-                hint="start it with `dask scheduler` and workers with `dask worker ADDRESS`, or use --workers N",
+                hint="start it with `dask scheduler` and workers with `dask worker ADDRESS`, or use local workers",
             ) from None
         try:
             yield client
@@ -352,7 +352,7 @@ def describe_block(job: _DescribeJob, i0: int, i1: int) -> int:
     done = _read_marker(marker)
     if done is not None and done.get("i1") == i1:
         return i1 - i0
-    from mapbuild.commands.describe import tile_vlad
+    from mapbuild.description import tile_vlad
     from runtime.features.extractor import make_extractor
     from runtime.pack import MapPack
 
@@ -401,10 +401,10 @@ def describe(
     quiet: bool = False,
     log: Callable[[str], None] | None = None,
 ) -> np.ndarray:
-    """:func:`mapbuild.commands.describe.run` on ``client``'s cluster: same stage record, same descriptors
+    """`mapbuild.description.run` on ``client``'s cluster: same stage record, same descriptors
     (within float rounding of the PCA product), then the same index stage."""
-    from mapbuild.commands import describe as describe_cmd
-    from mapbuild.commands.vocab import progress_bar
+    from mapbuild import description
+    from mapbuild.progress import progress_bar
     from runtime.features.extractor import check_identity, make_extractor
     from runtime.pack import MapPack
     from runtime.vpr.pca import Pca
@@ -415,11 +415,11 @@ def describe(
     pack_path = Path(pack_path)
     pack = MapPack.open(pack_path)
     vst = pack.require_stage("vocab", hint="run `mapbuild vocab PACK` first")
-    request = describe_cmd.describe_request(conf, vst["vocab_sha256"])
-    old = pack.manifest["stages"].get(describe_cmd.STAGE)
+    request = description.describe_request(conf, vst["vocab_sha256"])
+    old = pack.manifest["stages"].get(description.STAGE)
     extractor = extractor or make_extractor(conf.extractor)
     if old and not overwrite and old["config"].get("request") == request and pack.has_array(DESC_ARRAY):
-        return describe_cmd.run(conf, pack_path, extractor=extractor, quiet=quiet, log=say)
+        return description.run(conf, pack_path, extractor=extractor, quiet=quiet, log=say)
     check_identity(vst["extractor"], extractor.identity, where="vocabulary")
     t0 = time.perf_counter()
     centres = np.asarray(pack.load(VOCAB_ARRAY), np.float32)
@@ -430,7 +430,7 @@ def describe(
     step = max(1, int(dconf.block_tiles))
     staging = pack_path / STAGING_DIR / f"describe-{hashing.json_hash(request)[:16]}"
     with PackWriter.open(pack_path) as w:
-        w.drop_stage(describe_cmd.INDEX_STAGE)
+        w.drop_stage(description.INDEX_STAGE)
         _, reused = w.open_or_create_array(
             target, (n, dim), dtype, chunks=(min(step, max(n, 1)), dim), per_tile=True, onboard=not use_pca
         )
@@ -487,7 +487,7 @@ def describe(
             "dim": out_dim,
         }
         w.commit_stage(
-            describe_cmd.STAGE,
+            description.STAGE,
             config,
             arrays=arrays,
             summary={"seconds": time.perf_counter() - t0, "n_tiles": n, "dask_workers": _n_workers(client)},
@@ -495,7 +495,7 @@ def describe(
     shutil.rmtree(pack_path / STAGING_DIR, ignore_errors=True)
     desc32 = np.asarray(MapPack.open(pack_path).load(DESC_ARRAY), np.float32)
     say(f"describe: {n} tiles x {out_dim} on the cluster in {time.perf_counter() - t0:.1f} s")
-    describe_cmd.build_index(conf, pack_path, desc32, overwrite=overwrite, log=say)
+    description.build_index(conf, pack_path, desc32, overwrite=overwrite, log=say)
     return desc32
 
 

@@ -6,6 +6,9 @@ file, line or option at fault and says what to do; the CLI prints it without a t
 
 from __future__ import annotations
 
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+
 
 class FoundlocError(Exception):
     """Base class of every user-facing error raised by ``runtime`` (and, through subclasses, ``mapbuild``)."""
@@ -19,11 +22,32 @@ class FoundlocError(Exception):
 
 
 class ConfigError(FoundlocError):
-    """A command-line option or configuration value is invalid. The message names the option."""
+    """A configuration value (library code: the field's name) or command-line option (commands: the option,
+    see :meth:`renamed`) is invalid. The message names it."""
 
     def __init__(self, option: str, problem: str, *, hint: str | None = None) -> None:
         self.option = option
+        self.problem = problem
         super().__init__(f"{option}: {problem}", hint=hint)
+
+    @staticmethod
+    @contextmanager
+    def renamed(options: Mapping[str, str]) -> Iterator[None]:
+        """Re-raise a :class:`ConfigError` for a field in ``options`` under the option's name: how a command
+        maps the library's field names (``k``) to its own options (``-k``). Fields a library names in
+        backticks in the problem or hint (```camera```) are renamed too."""
+        try:
+            yield
+        except ConfigError as exc:
+            if exc.option not in options:
+                raise
+
+            def sub(text: str | None) -> str | None:
+                for field, option in options.items():
+                    text = text.replace(f"`{field}`", option) if text else text
+                return text
+
+            raise ConfigError(options[exc.option], sub(exc.problem) or "", hint=sub(exc.hint)) from exc
 
 
 # --- map pack -----------------------------------------------------------------------------------------

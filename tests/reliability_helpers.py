@@ -12,7 +12,7 @@ WORLD_CACHE: dict[str, dict[str, Path]] = {}
 
 def build_world(d: Path) -> dict[str, Path]:
     """A 400 m generated orthophoto, its pack (weights-free quick preset) and an 8 s flight over it."""
-    from mapbuild.commands.build import run as build
+    from mapbuild.build import run as build
     from mapbuild.simulate import Pattern
     from mapbuild.simulate import run as simulate
     from mapbuild.synthmap import SynthMapConf

@@ -34,7 +34,7 @@ def world(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 
 def build_world(d: Path) -> dict[str, Path]:
-    from mapbuild.commands.build import run as build
+    from mapbuild.build import run as build
     from mapbuild.simulate import Light, Pattern, Season
     from mapbuild.simulate import run as simulate
     from mapbuild.synthmap import SynthMapConf

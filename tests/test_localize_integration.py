@@ -25,7 +25,7 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    from mapbuild.commands.build import run as build
+    from mapbuild.build import run as build
     from mapbuild.simulate import Pattern
     from mapbuild.simulate import run as simulate
     from mapbuild.synthmap import SynthMapConf

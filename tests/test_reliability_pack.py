@@ -151,7 +151,7 @@ def indexed_pack(world: dict[str, Path], tmp_path_factory: pytest.TempPathFactor
     """The world's pack with an approximate (HNSW) faiss index blob, built by mapbuild's own index stage."""
     from dataclasses import replace
 
-    from mapbuild.commands.describe import build_index
+    from mapbuild.description import build_index
     from runtime.vpr.conf import VprConf, conf_from_dict
     from runtime.vpr.index import IndexConf, IndexKind
 

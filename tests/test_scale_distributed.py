@@ -14,7 +14,7 @@ import pytest
 dask = pytest.importorskip("dask")
 distributed = pytest.importorskip("distributed")
 
-from mapbuild.commands import build  # noqa: E402
+from mapbuild import build  # noqa: E402
 from runtime.pack import MapPack  # noqa: E402
 
 TILE: dict[str, object] = {"stride_m": 15.0, "footprint_m": 30.0, "tile_px": 48}
@@ -97,11 +97,13 @@ def test_cluster_options_are_checked() -> None:
     from mapbuild.distributed import cluster
     from runtime.errors import ConfigError
 
-    with pytest.raises(ConfigError, match="--workers"), cluster("tcp://127.0.0.1:1", 2):
+    # the library names its fields; `mapbuild build` maps them to its options (below)
+    with pytest.raises(ConfigError, match="^workers: give either"), cluster("tcp://127.0.0.1:1", 2):
         pass
-    with pytest.raises(ConfigError, match="--workers"), cluster(None, 0):
+    with pytest.raises(ConfigError, match="^workers: must be >= 1"), cluster(None, 0):
         pass
-    with pytest.raises(ConfigError, match="--scheduler"), cluster("tcp://127.0.0.1:9", None, connect_timeout_s=1):
+    with pytest.raises(ConfigError, match="^scheduler: cannot reach"), cluster("tcp://127.0.0.1:9", None,
+                                                                            connect_timeout_s=1):
         pass
     with cluster(None, None) as c:
         assert c is None
@@ -110,7 +112,7 @@ def test_cluster_options_are_checked() -> None:
     from mapbuild.cli import app
 
     res = CliRunner().invoke(app, ["build", "x.tif", "--out", "x.fpack", "--workers", "0"])
-    assert res.exit_code == 2 and "--workers" in res.output
+    assert res.exit_code == 2 and "--workers: must be >= 1" in res.output
 
 
 def test_finished_block_is_not_redone(pix4d_ortho: Path, tmp_path: Path) -> None:

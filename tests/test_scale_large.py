@@ -171,7 +171,7 @@ def test_peak_margin_statistic() -> None:
 
 @pytest.fixture(scope="module")
 def auto_pack(tmp_path_factory: pytest.TempPathFactory, brighton_ortho: Path) -> Path:
-    from mapbuild.commands import build
+    from mapbuild import build
 
     out = tmp_path_factory.mktemp("auto") / "auto.fpack"
     build.run(

@@ -54,7 +54,7 @@ def vit_world(tmp_path_factory: pytest.TempPathFactory, brighton_ortho: Path) ->
     """A pack described by a tiny random DINO ViT (registered weights), and that extractor exported to ONNX."""
     from test_vpr_weights import tiny_checkpoint
 
-    from mapbuild.commands import build
+    from mapbuild import build
 
     d = tmp_path_factory.mktemp("onnxworld")
     with pytest.MonkeyPatch.context() as mp:
@@ -122,7 +122,7 @@ def test_pipeline_query_uses_the_onnx_model(vit_world: dict[str, Path]) -> None:
         a, b = torch_q(job), onnx_q(job)
         assert a.tile_ids[0] == i and list(a.tile_ids) == list(b.tile_ids)
         np.testing.assert_allclose(a.scores, b.scores, atol=1e-3)
-    with pytest.raises(ExtractorMismatchError, match="--onnx"):
+    with pytest.raises(ExtractorMismatchError, match="not the extractor that described"):
         make_query(pack, flight, PipelineConf(onnx_model=str(vit_world["other"])))
 
 

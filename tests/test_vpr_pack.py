@@ -13,7 +13,7 @@ import pytest
 from typer.testing import CliRunner
 
 from mapbuild.cli import app as mapbuild_app
-from mapbuild.commands import build
+from mapbuild import build
 from runtime.camera import PinholeRadTan
 from runtime.cli import app as foundloc_app
 from runtime.errors import ExtractorMismatchError

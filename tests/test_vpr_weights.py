@@ -10,7 +10,7 @@ import torch
 from typer.testing import CliRunner
 
 from mapbuild.cli import app as mapbuild_app
-from mapbuild.commands import build
+from mapbuild import build
 from runtime.errors import ExtractorMismatchError
 from runtime.features import Release, VisionTransformer, ViTArch
 from runtime.pack import MapPack

@@ -1,103 +1,33 @@
-"""``mapbuild build ORTHO... --out PACK --preset NAME``: tile + vocabulary + descriptors + index in one go.
-
-Each stage is idempotent (a rerun skips what is already current) and shows a progress bar with an ETA.
-"""
+"""``mapbuild build ORTHO... --out PACK --preset NAME``: tile + vocabulary + descriptors + index in one go
+(the pipeline itself: :mod:`mapbuild.build`)."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated
 
-import numpy as np
 import typer
 
-from mapbuild import distributed, tiling
-from mapbuild.commands import describe as describe_cmd
-from mapbuild.commands import vocab as vocab_cmd
+from mapbuild import tiling
 from mapbuild.commands.describe import IndexOpt, PcaOpt
-from mapbuild.commands.vocab import ClustersOpt, WeightsOpt, progress_bar
+from mapbuild.commands.vocab import ClustersOpt, WeightsOpt
 from runtime.cli_common import OutOpt, OverwriteOpt, error_boundary
-from runtime.vpr.conf import PRESETS, resolve_vpr
+from runtime.errors import ConfigError
+from runtime.vpr.conf import PRESETS
 
-
-def run(
-    orthos: list[Path],
-    out: Path,
-    *,
-    preset: str | None = None,
-    tile_preset: str | None = None,
-    tile_overrides: dict[str, object] | None = None,
-    vpr_overrides: dict[str, object] | None = None,
-    from_vocab: Path | None = None,
-    overwrite: bool = False,
-    quiet: bool = False,
-    log: object = None,
-    scheduler: str | None = None,
-    workers: int | None = None,
-) -> Path:
-    say = log if callable(log) else (lambda _m: None)
-    with distributed.cluster(scheduler, workers) as client:
-        return _run(
-            orthos, out, preset, tile_preset, tile_overrides, vpr_overrides, from_vocab, overwrite, quiet, say, client
-        )
-
-
-def _run(
-    orthos: list[Path],
-    out: Path,
-    preset: str | None,
-    tile_preset: str | None,
-    tile_overrides: dict[str, object] | None,
-    vpr_overrides: dict[str, object] | None,
-    from_vocab: Path | None,
-    overwrite: bool,
-    quiet: bool,
-    say: Callable[[str], None],
-    client: Any,
-) -> Path:
-    tconf = tiling.resolve_conf(tile_preset, **(tile_overrides or {}))
-    vconf = resolve_vpr(preset, vpr_overrides)
-    from runtime.features.extractor import make_extractor
-
-    extractor = make_extractor(vconf.extractor)  # first: missing weights fail before any tiling work
-    infos = [tiling.inspect_source(Path(p)) for p in orthos] if orthos else []
-    n_cells = 0
-    if infos:
-        crs = tiling.choose_crs(infos)
-        bs = [tiling.bounds_in(crs, s) for s in infos]
-        bounds = (min(b[0] for b in bs), min(b[1] for b in bs), max(b[2] for b in bs), max(b[3] for b in bs))
-        grid = tiling.plan_grid(bounds, tconf)
-        n_cells = grid.n_rows * grid.n_cols
-    # The tiler reports tiles kept; cells below --min-valid are skipped, so the bar may end short of 100%.
-    with progress_bar(n_cells, "tile: tiles (of grid cells)", quiet=quiet) as update:
-        done = [0]
-
-        def on_batch(n_done: int) -> None:
-            update(n_done - done[0])
-            done[0] = n_done
-
-        cut = distributed.tile_cutter(client) if client is not None else None
-        res = tiling.run(tconf, orthos, out, overwrite=overwrite, log=say, on_batch=on_batch, cut=cut)
-    from runtime.pack import MapPack
-
-    fits = client is None and vocab_cmd.cache_fits(MapPack.open(res.path), extractor)  # workers extract their own
-    cache: dict[int, np.ndarray] | None = {} if fits else None
-    vocab_cmd.run(
-        vconf,
-        res.path,
-        from_vocab=from_vocab,
-        overwrite=overwrite,
-        quiet=quiet,
-        log=say,
-        extractor=extractor,
-        cache=cache,
-    )
-    if client is not None:
-        distributed.describe(vconf, res.path, client, extractor=extractor, overwrite=overwrite, quiet=quiet, log=say)
-    else:
-        describe_cmd.run(vconf, res.path, overwrite=overwrite, quiet=quiet, log=say, extractor=extractor, cache=cache)
-    return Path(res.path)
+# configuration fields named by library errors -> this command's options
+OPTIONS = {
+    "from_vocab": "--from",
+    "weights": "--weights",
+    "n_clusters": "--clusters",
+    "kind": "--index",
+    "dim": "--pca",
+    "stride_m": "--stride",
+    "footprint_m": "--footprint",
+    "tile_px": "--tile-px",
+    "scheduler": "--scheduler",
+    "workers": "--workers",
+}
 
 
 @error_boundary
@@ -128,21 +58,24 @@ def build(
     ] = None,
 ) -> None:
     """Build a complete map pack: tiles, VLAD vocabulary, tile descriptors and search index."""
-    run(
-        orthos,
-        out,
-        preset=preset,
-        tile_preset=tile_preset,
-        tile_overrides={"stride_m": stride, "footprint_m": footprint, "tile_px": tile_px},
-        vpr_overrides={
-            "extractor": {"weights": weights},
-            "vocab": {"n_clusters": clusters},
-            "index": {"kind": index},
-            "pca": {"dim": pca},
-        },
-        from_vocab=from_vocab,
-        overwrite=overwrite,
-        log=typer.echo,
-        scheduler=scheduler,
-        workers=workers,
-    )
+    from mapbuild import build as build_lib  # lazily: the entry point tunes the process before torch loads
+
+    with ConfigError.renamed(OPTIONS):
+        build_lib.run(
+            orthos,
+            out,
+            preset=preset,
+            tile_preset=tile_preset,
+            tile_overrides={"stride_m": stride, "footprint_m": footprint, "tile_px": tile_px},
+            vpr_overrides={
+                "extractor": {"weights": weights},
+                "vocab": {"n_clusters": clusters},
+                "index": {"kind": index},
+                "pca": {"dim": pca},
+            },
+            from_vocab=from_vocab,
+            overwrite=overwrite,
+            log=typer.echo,
+            scheduler=scheduler,
+            workers=workers,
+        )

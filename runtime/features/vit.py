@@ -196,9 +196,9 @@ class VisionTransformer(nn.Module):
         """(1, 1+gh*gw, D) position embedding for a gh x gw grid, bicubic, cached per size.
 
         Both releases pass a *scale factor* (not a size) to ``F.interpolate`` with the historical +0.1
-        offset (DINO issue #8): v1 in the parameter dtype, DINOv2 in float32 with ``antialias`` off for
-        the hub models and on (offset 0) for the register models (``dinov2/hub/backbones.py``). The grid
-        rows come first in both (their ``w`` is the tensor's dim 2).
+        offset (upstream facebookresearch/dino issue #8): v1 in the parameter dtype, DINOv2 in float32 with
+        ``antialias`` off for the hub models and on (offset 0) for the register models
+        (``dinov2/hub/backbones.py``). The grid rows come first in both (their ``w`` is the tensor's dim 2).
         """
         key = (gh, gw, dtype)
         hit = self._pos_cache.get(key)

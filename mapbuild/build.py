@@ -1,0 +1,95 @@
+"""A complete map pack in one go: tiles, VLAD vocabulary, tile descriptors and search index (the stages of
+:mod:`mapbuild.tiling`, :mod:`mapbuild.vocabulary`, :mod:`mapbuild.description`, in process or on a Dask
+cluster through :mod:`mapbuild.distributed`). Each stage shows a progress bar with an ETA."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mapbuild import description, distributed, tiling, vocabulary
+from mapbuild.progress import progress_bar
+from runtime.features.extractor import make_extractor
+from runtime.pack import MapPack
+from runtime.vpr.conf import resolve_vpr
+
+
+def run(
+    orthos: list[Path],
+    out: Path,
+    *,
+    preset: str | None = None,
+    tile_preset: str | None = None,
+    tile_overrides: dict[str, object] | None = None,
+    vpr_overrides: dict[str, object] | None = None,
+    from_vocab: Path | None = None,
+    overwrite: bool = False,
+    quiet: bool = False,
+    log: object = None,
+    scheduler: str | None = None,
+    workers: int | None = None,
+) -> Path:
+    """Tile ``orthos`` into a pack at ``out``, fit the vocabulary, describe the tiles and build the index;
+    on the Dask cluster at ``scheduler`` or a local one of ``workers`` processes when given. Each stage is
+    idempotent: a rerun skips what is already current."""
+    say = log if callable(log) else (lambda _m: None)
+    with distributed.cluster(scheduler, workers) as client:
+        return _run(
+            orthos, out, preset, tile_preset, tile_overrides, vpr_overrides, from_vocab, overwrite, quiet, say, client
+        )
+
+
+def _run(
+    orthos: list[Path],
+    out: Path,
+    preset: str | None,
+    tile_preset: str | None,
+    tile_overrides: dict[str, object] | None,
+    vpr_overrides: dict[str, object] | None,
+    from_vocab: Path | None,
+    overwrite: bool,
+    quiet: bool,
+    say: Callable[[str], None],
+    client: Any,
+) -> Path:
+    tconf = tiling.resolve_conf(tile_preset, **(tile_overrides or {}))
+    vconf = resolve_vpr(preset, vpr_overrides)
+    extractor = make_extractor(vconf.extractor)  # first: missing weights fail before any tiling work
+    infos = [tiling.inspect_source(Path(p)) for p in orthos] if orthos else []
+    n_cells = 0
+    if infos:
+        crs = tiling.choose_crs(infos)
+        bs = [tiling.bounds_in(crs, s) for s in infos]
+        bounds = (min(b[0] for b in bs), min(b[1] for b in bs), max(b[2] for b in bs), max(b[3] for b in bs))
+        grid = tiling.plan_grid(bounds, tconf)
+        n_cells = grid.n_rows * grid.n_cols
+    # The tiler reports tiles kept; cells below --min-valid are skipped, so the bar may end short of 100%.
+    with progress_bar(n_cells, "tile: tiles (of grid cells)", quiet=quiet) as update:
+        done = [0]
+
+        def on_batch(n_done: int) -> None:
+            update(n_done - done[0])
+            done[0] = n_done
+
+        cut = distributed.tile_cutter(client) if client is not None else None
+        res = tiling.run(tconf, orthos, out, overwrite=overwrite, log=say, on_batch=on_batch, cut=cut)
+    fits = client is None and vocabulary.cache_fits(MapPack.open(res.path), extractor)  # workers extract their own
+    cache: dict[int, np.ndarray] | None = {} if fits else None
+    vocabulary.run(
+        vconf,
+        res.path,
+        from_vocab=from_vocab,
+        overwrite=overwrite,
+        quiet=quiet,
+        log=say,
+        extractor=extractor,
+        cache=cache,
+    )
+    if client is not None:
+        distributed.describe(vconf, res.path, client, extractor=extractor, overwrite=overwrite, quiet=quiet, log=say)
+    else:
+        description.run(vconf, res.path, overwrite=overwrite, quiet=quiet, log=say, extractor=extractor, cache=cache)
+    return Path(res.path)
