@@ -300,8 +300,20 @@ def make_layout(size_m: float, seed: int) -> Layout:
     lay = Layout(size_m=size_m, seed=seed, sun_az_deg=float(rng.uniform(120, 240)),
                  sun_elev_deg=float(rng.uniform(35, 60)))
     occ = _Occupancy(size_m)
-    pad = 120.0
+    # The stages draw from one generator in this order: reordering them changes every map.
+    vor, seeds = _parcels(lay, rng, size_m, pad=120.0)
+    parcel_land = _land_use(lay, rng)
+    lake = _water(lay, rng, occ, size_m)
+    _roads(lay, rng, occ, size_m, vor, len(seeds))
+    _settlements(lay, rng, occ, parcel_land)
+    _trees_by_water(lay, rng, occ, size_m, lake)
+    lay.trees = np.vstack([lay.trees, *lay._tree_parts])
+    lay._tree_parts.clear()
+    return lay
 
+
+def _parcels(lay: Layout, rng: np.random.Generator, size_m: float, pad: float) -> tuple[Voronoi, F64]:
+    """Field parcels into ``lay.parcels``; returns the Voronoi diagram and its seeds (roads follow its edges)."""
     # --- parcels: Voronoi cells of jittered seeds, elongated along a regional direction as in real
     # field systems: isotropic cells in a squeezed space, stretched back (seeds spaced to match) ---
     spacing = 115.0
@@ -326,8 +338,12 @@ def make_layout(size_m: float, seed: int) -> Layout:
         poly = _clip_box(vor.vertices[reg].astype(float), -pad / 2, size_m + pad / 2)
         if len(poly) >= 3 and _poly_area(poly) > 10:
             lay.parcels.append(poly)
-    n_par = len(lay.parcels)
+    return vor, seeds
 
+
+def _land_use(lay: Layout, rng: np.random.Generator) -> list[Land]:
+    """Strips, land use and row pattern of every parcel's fields; returns each parcel's main land use."""
+    n_par = len(lay.parcels)
     # --- land use per parcel strip ---
     lands = list(_LAND_P)
     probs = np.array([_LAND_P[k] for k in lands])
@@ -373,7 +389,11 @@ def make_layout(size_m: float, seed: int) -> Layout:
                                       Land.PLOUGHED: rng.uniform(0.12, 0.25)}.get(land, rng.uniform(0.06, 0.2))
             lay.field_tram_m[fid] = rng.choice([18.0, 21.0, 24.0, 28.0]) if land in (
                 Land.CROP, Land.RIPE, Land.RAPESEED) and rng.random() < 0.75 else 0.0
+    return parcel_land
 
+
+def _water(lay: Layout, rng: np.random.Generator, occ: _Occupancy, size_m: float) -> F64:
+    """A river across the map and a lake; returns the lake's outline."""
     # --- water: a river crossing the map and a lake ---
     river = _meander(rng, size_m, 6.0, 0.05)
     rw = 14 + 6 * np.sin(np.cumsum(np.full(len(river), 0.01)) + rng.uniform(0, 6)) + rng.uniform(0, 6)
@@ -386,7 +406,11 @@ def make_layout(size_m: float, seed: int) -> Layout:
     lake = np.c_[lc[0] + r0 * (1 + wob) * np.cos(ang), lc[1] + 0.7 * r0 * (1 + wob) * np.sin(ang)]
     lay.lakes.append(lake)
     occ.poly(lake)
+    return lake
 
+
+def _roads(lay: Layout, rng: np.random.Generator, occ: _Occupancy, size_m: float, vor: Voronoi, n_seeds: int) -> None:
+    """Major roads, a straight one, and minor roads, tracks and margins (with hedgerows) on parcel edges."""
     # --- roads: major curved roads, a straight one, minor roads and tracks on parcel edges ---
     # roads may bridge the water but not run along it: redraw a road that overlaps it for long
     def along_water(pts: F64) -> bool:
@@ -412,7 +436,7 @@ def make_layout(size_m: float, seed: int) -> Layout:
             break
     edges: set[tuple[int, int]] = set()
     for (a, b), rv in zip(vor.ridge_points, vor.ridge_vertices, strict=True):
-        if -1 in rv or a >= len(seeds) or b >= len(seeds):
+        if -1 in rv or a >= n_seeds or b >= n_seeds:
             continue
         edges.add((rv[0], rv[1]))
     for v0, v1 in sorted(edges):
@@ -439,6 +463,9 @@ def make_layout(size_m: float, seed: int) -> Layout:
             tp = p0 + t * (p1 - p0) + rng.normal(0, 1.0, (k, 2))
             _add_trees(lay, rng, tp, occ, r_range=(2.0, 4.5))
 
+
+def _settlements(lay: Layout, rng: np.random.Generator, occ: _Occupancy, parcel_land: list[Land]) -> None:
+    """Villages, forests, meadow trees and farmsteads on their parcels."""
     # --- villages and farmsteads ---
     for p, land in enumerate(parcel_land):
         poly = lay.parcels[p]
@@ -453,6 +480,9 @@ def make_layout(size_m: float, seed: int) -> Layout:
         if land in (Land.CROP, Land.MEADOW, Land.PLOUGHED) and rng.random() < 0.12:
             _farmstead(lay, rng, poly, occ)
 
+
+def _trees_by_water(lay: Layout, rng: np.random.Generator, occ: _Occupancy, size_m: float, lake: F64) -> None:
+    """Riparian trees along the river and the lake shore, and a few solitary trees anywhere."""
     # riparian trees along the river and the lake shore
     for kind, pts, rw in lay.lines:
         if kind != LineKind.RIVER:
@@ -470,9 +500,6 @@ def make_layout(size_m: float, seed: int) -> Layout:
         _add_trees(lay, rng, tp[rng.random(len(tp)) < 0.5], None, r_range=(2.5, 5.0))
     # a few solitary trees anywhere
     _add_trees(lay, rng, rng.uniform(0, size_m, (int(size_m * size_m / 20000), 2)), occ, r_range=(2.5, 6.0))
-    lay.trees = np.vstack([lay.trees, *lay._tree_parts])
-    lay._tree_parts.clear()
-    return lay
 
 
 def _sample_in(rng: np.random.Generator, poly: F64, k: int) -> F64:
@@ -584,6 +611,24 @@ def _bbox_hit(pts: F64, pad: float, x0: float, y0: float, x1: float, y1: float) 
     return bool(lo[0] < x1 and hi[0] > x0 and lo[1] < y1 and hi[1] > y0)
 
 
+@dataclass(frozen=True)
+class _Window:
+    """The block of map rendered at once: the requested window plus a margin, in metres and pixels."""
+
+    gsd: float
+    x0: float
+    y0: float
+    x1: float
+    y1: float
+    xs: F64  # pixel-centre eastings (metres from the map's west edge)
+    ys: F64  # pixel-centre southings
+    salt: int  # noise seed of the layout
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return len(self.ys), len(self.xs)
+
+
 def render_window(lay: Layout, gsd: float, col0: int, row0: int, width: int, height: int) -> NDArray[np.uint8]:
     """Pixels ``[row0:row0+height, col0:col0+width]`` of the map at ``gsd`` as RGB uint8."""
     margin = int(math.ceil(40.0 / gsd))  # covers the largest shadow / crown spilling into the window
@@ -592,8 +637,23 @@ def render_window(lay: Layout, gsd: float, col0: int, row0: int, width: int, hei
     x1, y1 = x0 + W * gsd, y0 + H * gsd
     xs = x0 + (np.arange(W) + 0.5) * gsd
     ys = y0 + (np.arange(H) + 0.5) * gsd
-    salt = lay.seed * 1000
+    win = _Window(gsd, x0, y0, x1, y1, xs, ys, lay.seed * 1000)
+    fid = _field_ids(lay, win)
+    img = _fields(lay, win, fid)
+    img, water = _water_and_lines(lay, win, img)
+    img, tr, bsel = _shadows(lay, win, img, water)
+    sun_az = math.radians(lay.sun_az_deg)
+    light = np.array([math.sin(sun_az), -math.cos(sun_az)])  # toward the sun in map x/y
+    _buildings(win, img, bsel, light)
+    _crowns(win, img, tr, light)
+    out = _finish(win, img, water)
+    return out[margin: margin + height, margin: margin + width]
 
+
+def _field_ids(lay: Layout, win: _Window) -> NDArray[np.int64]:
+    """Field id (parcel * MAX_STRIPS + strip) of every pixel."""
+    gsd, x0, y0, x1, y1, xs, ys, salt = win.gsd, win.x0, win.y0, win.x1, win.y1, win.xs, win.ys, win.salt
+    H, W = win.shape
     # --- parcels and strips -> field id per pixel ---
     plabel = np.full((H, W), -1, np.int32)
     for p, poly in enumerate(lay.parcels):
@@ -607,7 +667,12 @@ def render_window(lay: Layout, gsd: float, col0: int, row0: int, width: int, hei
     strip = (u[..., None] > lay.strip_bounds[plabel]).sum(-1)
     fid = plabel * MAX_STRIPS + strip
     del u, th, strip
+    return np.asarray(fid, np.int64)
 
+
+def _fields(lay: Layout, win: _Window, fid: NDArray[np.int64]) -> F32:
+    """The fields' colour with rows, tramlines, vigour, patches and hue drift, (H, W, 3) float32."""
+    gsd, xs, ys, salt = win.gsd, win.xs, win.ys, win.salt
     land = lay.field_land[fid]
     img = lay.field_rgb[fid].copy()  # (H, W, 3) float32
     # rows: a band-limited sinusoid (box-filter attenuation sinc(gsd/period) removes moire)
@@ -648,7 +713,13 @@ def render_window(lay: Layout, gsd: float, col0: int, row0: int, width: int, hei
     img[..., 0] *= 1 + 0.06 * hue
     img[..., 2] *= 1 - 0.05 * hue
     del shade, blot, is_grass, is_soil, hue
+    return img
 
+
+def _water_and_lines(lay: Layout, win: _Window, img: F32) -> tuple[F32, F32]:
+    """Yards, lakes, rivers, tracks and roads drawn over ``img``; returns it and the water mask."""
+    gsd, x0, y0, x1, y1, xs, ys, salt = win.gsd, win.x0, win.y0, win.x1, win.y1, win.xs, win.ys, win.salt
+    H, W = win.shape
     # --- yards, lakes, lines ---
     for yard in lay.yards:
         if _bbox_hit(yard, 0, x0, y0, x1, y1):
@@ -680,7 +751,13 @@ def render_window(lay: Layout, gsd: float, col0: int, row0: int, width: int, hei
                           cv2.LINE_8, _SHIFT)
     water = water * (1 - bridge)  # no water texture or shadow damping on bridges
     img = img * (1 - marks[..., None]) + np.array(_MARKING, np.float32) * marks[..., None]
+    return img, water
 
+
+def _shadows(lay: Layout, win: _Window, img: F32, water: F32) -> tuple[F32, F64, list[Any]]:
+    """Tree and building shadows darken ``img``; returns it, the trees and the buildings in the window."""
+    gsd, x0, y0, x1, y1 = win.gsd, win.x0, win.y0, win.x1, win.y1
+    H, W = win.shape
     # --- shadows (trees and buildings), then buildings and crowns on top ---
     sun_az, sun_el = math.radians(lay.sun_az_deg), math.radians(lay.sun_elev_deg)
     sdir = np.array([-math.sin(sun_az), math.cos(sun_az)])  # shadow direction, map x east / y south
@@ -702,8 +779,12 @@ def render_window(lay: Layout, gsd: float, col0: int, row0: int, width: int, hei
     shadow = cv2.GaussianBlur(shadow, (0, 0), max(0.6, 0.5 / gsd))
     img *= (1 - 0.55 * shadow * (1 - 0.4 * water))[..., None]
     del shadow
+    return img, tr, bsel
 
-    light = np.array([math.sin(sun_az), -math.cos(sun_az)])  # toward the sun in map x/y
+
+def _buildings(win: _Window, img: F32, bsel: list[Any], light: F64) -> None:
+    """Roofs into ``img``: gables lit on the sun's side, flat roofs with a parapet line."""
+    gsd, x0, y0 = win.gsd, win.x0, win.y0
     for rect, _, roof, gable in bsel:
         col = _ROOF_RGB[roof]
         px = _to_px(rect, x0, y0, gsd)
@@ -727,6 +808,11 @@ def render_window(lay: Layout, gsd: float, col0: int, row0: int, width: int, hei
             inner = (rect - rect.mean(0)) * 0.85 + rect.mean(0)
             cv2.polylines(img, [_to_px(inner, x0, y0, gsd)], True, tuple(float(v) for v in col * 0.85), 1,
                           cv2.LINE_8, _SHIFT)
+
+
+def _crowns(win: _Window, img: F32, tr: F64, light: F64) -> None:
+    """Tree crowns into ``img``."""
+    gsd, x0, y0 = win.gsd, win.x0, win.y0
     # crowns: dark rim, body, and a highlight offset toward the sun
     base = np.array([0.12, 0.21, 0.09], np.float32)
     for x, y, r, _, shade_v, hue_v in tr:
@@ -738,6 +824,10 @@ def render_window(lay: Layout, gsd: float, col0: int, row0: int, width: int, hei
             rr = max(1, int(r * frac / gsd * _SCALE))
             cv2.circle(img, (int(cc[0]), int(cc[1])), rr, tuple(float(v) for v in col * gain), -1, cv2.LINE_8, _SHIFT)
 
+
+def _finish(win: _Window, img: F32, water: F32) -> NDArray[np.uint8]:
+    """Texture, grain and haze over the whole block, then gamma to uint8."""
+    gsd, xs, ys, salt = win.gsd, win.xs, win.ys, win.salt
     # --- multi-scale texture everywhere; water stays smooth ---
     tex = 0.05 * fbm(xs, ys, (300.0, 120.0), salt + 11) + 0.05 * fbm(xs, ys, (4.0, 2.0, 1.0), salt + 12)
     grain = 0.035 * pixel_noise(xs, ys, gsd, salt + 13)
@@ -747,7 +837,7 @@ def render_window(lay: Layout, gsd: float, col0: int, row0: int, width: int, hei
     img = 0.75 * img + 0.25 * lum[..., None]
     img = 0.93 * img + 0.04 * np.array([0.55, 0.6, 0.68], np.float32)
     out = np.clip(np.power(np.clip(img, 0, 1), 1 / 1.15) * 255 + 0.5, 0, 255).astype(np.uint8)
-    return out[margin: margin + height, margin: margin + width]
+    return out
 
 
 def _grow(poly: F64, d: float) -> F64:
