@@ -11,7 +11,7 @@ and how many frames the VIO tracked (a flight it cannot track measures only the 
 re-initialising odometry: at 128x96 it did not track, at 192x154 it lost scale; 256x205 is the lowest
 tested size where it tracks).
 
-``--vio-preset realtime`` is what a 24 Hz payload runs (README). ``--follow`` runs while a
+``--vio-preset realtime`` is what a 24 Hz payload runs (docs/design/vio.md). ``--follow`` runs while a
 ``--render-only`` process with the same options is still rendering (rendering an hour takes about as long
 as running it): each frame is read once rendered, and the frame times leave out the wait for it.
 

@@ -1,4 +1,4 @@
-"""Sub-tile registration accuracy (issue 7): synthetic warps of real and generated maps, and the real
+"""Sub-tile registration accuracy: synthetic warps of real and generated maps, and the real
 Brighton Beach photos against their orthophoto and GPS.
 
 Part 1 (controlled): a query view (60 m, the tile footprint) is cut from a map around a known centre with a

@@ -1,4 +1,4 @@
-"""Tiling throughput and peak memory on generated 0.1 m GeoTIFFs of growing size (issue: flat memory).
+"""Tiling throughput and peak memory on generated 0.1 m GeoTIFFs of growing size (memory must stay flat).
 
     python bench/tiling.py            # 5,000 and 20,000 px per side (the paper's 0.1 m source resolution)
     python bench/tiling.py --quick    # 2,000 and 5,000 px

@@ -12,11 +12,11 @@ Runs on a fresh machine without weights (the weights-free RootSIFT VPR backend),
    candidates;
 5. ``foundloc eval``: the error table, ``trajectory.png``, ``error.png`` and a box plot.
 
-The same steps for your own data (see README, "Run it on your own map")::
+The same steps for your own data (README.md, "Your own map and flight")::
 
     mapbuild build my_ortho.tif --out my.fpack                         # weights-free
     mapbuild weights add dino_vits8 dino_deitsmall8_pretrain.pth        # or with DINO ...
-    mapbuild build my_ortho.tif --out my.fpack --preset anyloc-dinov1   # ... the paper's VPR
+    mapbuild build my_ortho.tif --out my.fpack --preset anyloc-dinov1 --weights dino_vits8   # ... the paper's VPR
     foundloc run --pack my.fpack --flight MY_FLIGHT --out out/run
     foundloc eval out/run --flight MY_FLIGHT
 """
@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
 
-    from mapbuild.commands.build import run as build
+    from mapbuild.build import run as build
     from mapbuild.errors import OutputError
     from mapbuild.simulate import Light, Pattern, Season
     from mapbuild.simulate import run as simulate

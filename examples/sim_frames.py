@@ -1,4 +1,4 @@
-"""Example simulator frames beside the map tile they show (for the README): ``python examples/sim_frames.py``.
+"""Example simulator frames beside the map tile they show (docs/design/simulator.md): ``python examples/sim_frames.py``.
 
 Writes ``docs/sim/<condition>.jpg``: left, the orthophoto around the camera footprint (north up, as the map
 pack stores it); right, the simulated camera frame (drone heading north, nadir camera, 60 m, 640x512).
