@@ -158,7 +158,7 @@ class BagSource(SourceBase):
                 break
         dt = np.diff(np.asarray(times, dtype=np.int64))
         dt = dt[dt > 0]
-        return round(1e9 / float(np.median(dt)), 3) if dt.size else None
+        return round(1e9 / float(np.median(dt.astype(np.float64))), 3) if dt.size else None
 
     def _resolve_camera(self, camera: PinholeRadTan | str | Path | None) -> PinholeRadTan:
         rate = self._rate_hz(Stream.CAMERA) or 24.0
