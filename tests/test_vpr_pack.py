@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from mapbuild.cli import app as mapbuild_app
 from mapbuild import build
+from mapbuild.cli import app as mapbuild_app
 from runtime.camera import PinholeRadTan
 from runtime.cli import app as foundloc_app
 from runtime.errors import ExtractorMismatchError

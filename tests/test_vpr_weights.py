@@ -9,8 +9,8 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from mapbuild.cli import app as mapbuild_app
 from mapbuild import build
+from mapbuild.cli import app as mapbuild_app
 from runtime.errors import ExtractorMismatchError
 from runtime.features import Release, VisionTransformer, ViTArch
 from runtime.pack import MapPack
