@@ -3,6 +3,7 @@ ONNX model for the onnxruntime backend (:mod:`runtime.features.onnx_backend`).""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated
 
@@ -38,7 +39,8 @@ def export_onnx(
         econf = conf_from_dict(VprConf, st["vpr"]).extractor
     else:
         econf = resolve_vpr(preset, {"extractor": {"weights": weights}}).extractor
-    ex = make_extractor(econf)
+    # the export traces the plain model: no packed copy of the weights, nothing to compile
+    ex = make_extractor(replace(econf, packed=False, compile=False))
     if not isinstance(ex, ViTExtractor):
         raise ConfigError("--preset", f"the {econf.backend.value} extractor has no model to export (it is OpenCV)")
     export(ex, out)

@@ -120,8 +120,9 @@ class Retriever:
         compile: bool | None = None,
     ) -> Retriever:
         """Load from a :class:`runtime.pack.MapPack` (or its path). ``extractor`` overrides the pack's own
-        (it must have the same identity); ``precision``/``threads``/``compile`` tune the pack's own; ``exact``
-        ignores an approximate index."""
+        (it must have the same identity); ``precision``/``compile`` tune the pack's own; ``threads`` is recorded
+        in its configuration for the entry point to apply (:func:`runtime.features.tuning.tune_process`: thread
+        counts are the process's); ``exact`` ignores an approximate index."""
         if isinstance(pack, (str, Path)):
             from runtime.pack import MapPack
 
