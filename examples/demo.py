@@ -46,6 +46,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--camera-hz", type=float, default=10.0, help="simulated camera rate (the paper: 24 Hz)")
     ap.add_argument("--no-baselines", action="store_true", help="only the FoundLoc run")
     a = ap.parse_args(argv)
+    from runtime.features.tuning import tune_process
+
+    tune_process()  # the process settings every entry point applies (OpenMP wait policy, allocator)
     out: Path = a.out
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
