@@ -88,10 +88,11 @@ def section(script: Path, command: str, out: str, rc: int, wall: float, where: s
             f"{body}\n")
 
 
-def merge(old: str, new: dict[str, str]) -> str:
-    """The document with the sections in ``new`` (keyed by command) replaced or added, others kept."""
+def merge(old: str, new: dict[str, str], every: list[Path] | None = None) -> str:
+    """The document with the sections in ``new`` (keyed by command) replaced or added, others kept; the
+    scripts of ``every`` with no section yet are listed at the end."""
     kept: dict[str, str] = {}
-    parts = _SECTION.split(old)
+    parts = _SECTION.split(old.split("\n## Not run yet\n")[0])
     for i in range(1, len(parts) - 1, 2):
         kept[parts[i]] = f"## `{parts[i]}`{parts[i + 1]}".rstrip() + "\n"
     # a rerun with or without --quick replaces the other variant of the same script
@@ -100,7 +101,12 @@ def merge(old: str, new: dict[str, str]) -> str:
         for k in [k for k in kept if k.replace(" --quick", "") == base]:
             del kept[k]
     kept.update(new)
-    return HEADER + "\n" + "\n".join(kept[k] for k in kept)
+    doc = HEADER + "\n" + "\n".join(kept[k] for k in kept)
+    ran = {k.split()[1] for k in kept}  # "bench/NAME.py"
+    todo = [p for p in every or [] if f"bench/{p.name}" not in ran]
+    if todo:
+        doc += "\n## Not run yet\n\n" + "".join(f"- `python bench/{p.name}`\n" for p in todo)
+    return doc
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -118,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
         summary.append((script.stem, wall, rc))
         done[command] = section(script, command, out, rc, wall, where)
         if not args.no_doc:  # after every script, so an interrupted run keeps what it measured
-            DOC.write_text(merge(DOC.read_text() if DOC.exists() else "", done))
+            DOC.write_text(merge(DOC.read_text() if DOC.exists() else "", done, scripts([])))
     print("\n## summary\n\n| benchmark | wall s | result |\n|---|---:|---|")
     for name, wall, rc in summary:
         print(f"| {name} | {wall:.0f} | {'ok' if rc == 0 else f'FAILED (exit {rc})'} |")
