@@ -9,7 +9,7 @@ import pytest
 import torch
 import torch.nn.functional as F  # noqa: N812 - the torch idiom
 
-from runtime.features import Backend, ExtractorConf, Facet, Precision
+from runtime.features import Backend, ExtractorConf, Facet, ForwardKind, Precision
 from runtime.features.extractor import ViTExtractor
 from runtime.features.fast import int8_extractor
 from runtime.features.frame import FrameExtractor
@@ -69,8 +69,11 @@ def test_extractor_runs_packed_by_default_and_plain_on_request() -> None:
         conf = dataclasses.replace(base, precision=precision)
         packed = ViTExtractor(conf, random_vit(V1, seed=3), weights_sha256="x")
         plain = ViTExtractor(dataclasses.replace(conf, packed=False), random_vit(V1, seed=3), weights_sha256="x")
-        a, b = packed(img), plain(img)  # one image: the FrameExtractor path
         dtype = torch.bfloat16 if precision is Precision.BF16 else torch.float32
+        # the forward is chosen when the extractor is made, before any image
+        assert packed.forward_kind is (ForwardKind.PACKED if packed_available(dtype) else ForwardKind.EAGER)
+        assert plain.forward_kind is ForwardKind.EAGER
+        a, b = packed(img), plain(img)  # one image: the FrameExtractor path
         # bf16 weights pack only on CPUs with AVX-512 BW/VL/DQ or AVX-NE-CONVERT: elsewhere the plain model runs
         assert packed.packed == packed_available(dtype) and not plain.packed
         np.testing.assert_allclose(a, b, rtol=tol, atol=tol)
