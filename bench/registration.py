@@ -1,4 +1,4 @@
-"""Sub-tile registration accuracy (issue 7): synthetic warps of real and generated maps, and the real
+"""Sub-tile registration accuracy: synthetic warps of real and generated maps, and the real
 Brighton Beach photos against their orthophoto and GPS.
 
 Part 1 (controlled): a query view (60 m, the tile footprint) is cut from a map around a known centre with a
@@ -424,6 +424,9 @@ def _table(rows: list[dict[str, object]], cols: list[str]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from runtime.features.tuning import tune_process
+
+    tune_process()  # process settings of the entry points: OpenMP wait policy, allocator
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer trials")
     ap.add_argument("--trials", type=int, default=None)

@@ -1,21 +1,19 @@
-"""The onboard extractor loop (runtime.features.fast): same features through the buffered frame path,
-bf16 and int8 fidelity to fp32, one model per process, thread settings."""
+"""The onboard extractor loop: same features through the buffered frame path (runtime.features.frame),
+bf16 and int8 fidelity to fp32 and one model per process (runtime.features.fast), process settings applied
+by tune_process and never by making an extractor (runtime.features.tuning)."""
 
 from __future__ import annotations
 
 import dataclasses
 
 import numpy as np
+import pytest
 import torch
 
-from runtime.features import Backend, ExtractorConf, Facet, Precision, random_vit_extractor
-from runtime.features.fast import (
-    FrameExtractor,
-    configure_threads,
-    cosine_fidelity,
-    int8_extractor,
-    shared_extractor,
-)
+from runtime.errors import ConfigError
+from runtime.features import Backend, ExtractorConf, Facet, Precision, random_vit_extractor, tuning
+from runtime.features.fast import cosine_fidelity, int8_extractor, shared_extractor
+from runtime.features.frame import FrameExtractor
 
 CONF = ExtractorConf(backend=Backend.DINO_V1, layer=3, facet=Facet.KEY, input_hw=(64, 80))
 
@@ -64,19 +62,33 @@ def test_one_model_per_process_and_threads() -> None:
     assert a is b and shared_extractor(ExtractorConf(input_hw=(96, 96))) is not a
     before = torch.get_num_threads()
     try:
-        assert configure_threads(1) == 1 and torch.get_num_threads() == 1
+        assert tuning.tune_process(1, retain_memory=False).threads == 1 and torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(before)
+    with pytest.raises(ConfigError, match="threads"):
+        tuning.tune_process(0)
+
+
+def test_making_an_extractor_leaves_the_process_alone() -> None:
+    """Threads and the allocator are the entry point's (tune_process), not a side effect of an extractor."""
+    before = torch.get_num_threads()
+    other = 1 if before != 1 else 2
+    retained = tuning._retained
+    ex = random_vit_extractor(dataclasses.replace(CONF, threads=other), "dino_vits16")
+    ex(_image())
+    assert torch.get_num_threads() == before
+    assert tuning._retained is retained
 
 
 _ALLOCATOR = """
 import ctypes, ctypes.util, json, sys
 import numpy as np
 from runtime.features import Backend, ExtractorConf, Facet, random_vit_extractor
-import runtime.features.fast as fast
+from runtime.features.tuning import tune_process
 
+tuned = tune_process().retained_memory  # what the entry points call before any frame
 conf = ExtractorConf(backend=Backend.DINO_V1, layer=3, facet=Facet.KEY, input_hw=(64, 80))
-ex = random_vit_extractor(conf, "dino_vits16")  # every ViT extractor applies retain_freed_memory
+ex = random_vit_extractor(conf, "dino_vits16")
 ex(np.zeros((64, 80, 3), np.uint8))
 libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
 
@@ -102,14 +114,14 @@ def block(nbytes):  # (bytes newly mapped for the block, heap bytes given back t
     return m1.hblkhd - m0.hblkhd, m1.arena - m2.arena
 
 
-print(json.dumps({"retained": fast._retained, "activation": block(16 << 20), "huge": block(96 << 20)}))
+print(json.dumps({"retained": tuned, "activation": block(16 << 20), "huge": block(96 << 20)}))
 """
 
 
-def test_extractors_keep_freed_activation_memory_mapped() -> None:
+def test_tuned_process_keeps_freed_activation_memory_mapped() -> None:
     """The paper's ViT-S/8 frame frees and reallocates activations of several MB every op. Without
     ``retain_freed_memory`` glibc maps such blocks fresh from the kernel (zero-filled pages, a fault each) and
-    returns them on free; with it (every ViT extractor applies it) blocks up to 32 MB come from the heap and
+    returns them on free; with it (``tune_process``, which the entry points call) blocks up to 32 MB come from the heap and
     the heap is not trimmed, so the next frame reuses the same pages. Asserted on the allocator's own
     accounting (mallinfo2), not on page-fault counts, which depend on the kernel and glibc build."""
     import json
@@ -119,7 +131,7 @@ def test_extractors_keep_freed_activation_memory_mapped() -> None:
     from pathlib import Path
 
     if platform.libc_ver()[0] != "glibc":
-        from runtime.features.fast import retain_freed_memory
+        from runtime.features.tuning import retain_freed_memory
 
         assert retain_freed_memory() is False  # the allocator is left alone where it is not glibc
         return

@@ -32,6 +32,7 @@ import torch.nn.functional as F  # noqa: N812 - the torch idiom
 from torch import nn
 
 from runtime.errors import WeightsError
+from runtime.features.base import Facet
 
 
 class Release(enum.Enum):
@@ -39,13 +40,6 @@ class Release(enum.Enum):
 
     DINO_V1 = "dino-v1"
     DINO_V2 = "dinov2"
-
-
-class Facet(enum.Enum):
-    QUERY = "query"
-    KEY = "key"
-    VALUE = "value"
-    TOKEN = "token"
 
 
 class Ffn(enum.Enum):
@@ -202,9 +196,9 @@ class VisionTransformer(nn.Module):
         """(1, 1+gh*gw, D) position embedding for a gh x gw grid, bicubic, cached per size.
 
         Both releases pass a *scale factor* (not a size) to ``F.interpolate`` with the historical +0.1
-        offset (DINO issue #8): v1 in the parameter dtype, DINOv2 in float32 with ``antialias`` off for
-        the hub models and on (offset 0) for the register models (``dinov2/hub/backbones.py``). The grid
-        rows come first in both (their ``w`` is the tensor's dim 2).
+        offset (upstream facebookresearch/dino issue #8): v1 in the parameter dtype, DINOv2 in float32 with
+        ``antialias`` off for the hub models and on (offset 0) for the register models
+        (``dinov2/hub/backbones.py``). The grid rows come first in both (their ``w`` is the tensor's dim 2).
         """
         key = (gh, gw, dtype)
         hit = self._pos_cache.get(key)
