@@ -2,14 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from runtime.errors import FoundlocError
+from runtime.errors import ConfigError, FoundlocError
 
 # Options used by several commands are declared once here so their names and help stay identical.
 PackOpt = Annotated[Path, typer.Option("--pack", help="Map pack directory (NAME.fpack).")]
@@ -56,3 +57,17 @@ def error_boundary(func: Callable[..., object]) -> Callable[..., object]:
             raise typer.Exit(exc.exit_code) from None
 
     return wrapper
+
+
+@contextlib.contextmanager
+def option_errors(option_of: Mapping[str, str]) -> Iterator[None]:
+    """Library errors name the setting or input at fault (``pipeline.top_k``, ``retrievals``); inside this
+    context a :class:`ConfigError` naming one of ``option_of`` names the command's option instead."""
+    try:
+        yield
+    except ConfigError as exc:
+        opt = option_of.get(exc.option)
+        if opt is None:
+            raise
+        problem = exc.message[len(exc.option) + 2:] if exc.message.startswith(f"{exc.option}: ") else exc.message
+        raise ConfigError(opt, problem, hint=exc.hint) from None

@@ -13,8 +13,8 @@ kidnapped start and failure handling:
   trusted alignment re-anchors the filter and the status returns to ``aligned``.
 
 Time without visual tracking (``on_vio`` told the VIO is ``degraded``, ``reset`` or re-initialising, or an
-interval between frames over ``blind.max_frame_gap_s``; the pipeline's camera-gap rows carry their own IMU
-prediction uncertainty, ``runtime.localize.pipeline._Gap``): the odometry then runs on the IMU alone and its
+interval between frames over ``blind.max_frame_gap_s``; rows written during a camera gap carry their own
+IMU prediction uncertainty, :meth:`Fusion.on_camera_gap`): the odometry then runs on the IMU alone and its
 error grows with time (:func:`runtime.localize.ekf.blind_std`, plus any motion the odometry misses while it
 holds or restarts, or the VIO's own covariance growth when that is larger), so the reported covariance
 grows with it. The anchored corrector and late VPR observations cannot reduce that part (it is common to
@@ -25,6 +25,9 @@ consumers gate on it, e.g. the MAVLink output's ``max_horizontal_std_m``); gate 
 captured without visual tracking (a black or blurred image) do not count towards ``lost``. Fixes resume as
 soon as VPR observations of trackable frames pass the (then wider) gate.
 
+The fusion also owns the heading the VPR queries are orthorectified with (:meth:`Fusion.query_heading`):
+the alignment's once anchored, before that the last accepted registration's.
+
 The paper's baselines (Table II) are selected with :class:`Baseline`.
 """
 
@@ -34,7 +37,7 @@ import bisect
 import enum
 import math
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -45,6 +48,15 @@ from runtime.localize.filtering import FilterConf, FilteredObservation, filter_c
 from runtime.types import FixStatus, VioStatus
 
 F64 = NDArray[np.float64]
+
+
+class HeadingSource(enum.Enum):
+    """Where the heading a keyframe was orthorectified with came from."""
+
+    ALIGNMENT = "alignment"  # the trusted alignment of the odometry to the map
+    REGISTRATION = "registration"  # the last accepted sub-tile registration, before the track is anchored
+    COMPASS = "compass"
+    SEARCH = "search"  # none known: several headings tried, the best-scoring kept
 
 
 class Baseline(enum.Enum):
@@ -148,6 +160,9 @@ class FusionCounts:
     blind_frames: int = 0  # frames (and gap rows) without visual tracking
     odometry_jumps: int = 0  # odometry steps over blind.max_speed_mps, held instead of applied
     window_drops: int = 0  # keyframes dropped from the alignment window after a blind stretch
+    camera_gaps: int = 0  # episodes of rows written without a camera frame
+    gap_rows: int = 0
+    longest_camera_gap_ns: int = 0
     updates: dict[str, int] = field(default_factory=lambda: {c.value: 0 for c in Corrector})
     rejections: dict[str, int] = field(default_factory=lambda: {c.value: 0 for c in Corrector})
 
@@ -199,6 +214,13 @@ class Fusion:
         self._last_fix: tuple[int, F64, F64, F64] | None = None
         self._drift_samples: deque[float] = deque(maxlen=max(int(conf.drift.window), 1))
         self.drift_frac = float(conf.ekf.drift_frac)
+        # Map yaw of the odom frame from the last accepted registration (see query_heading).
+        self.registration_yaw_map_odom: float | None = None
+        # A camera gap's added uncertainty (see on_camera_gap): 2x2 on the rows, the gap's state, and the
+        # correction counts when frames returned (None: not yet)
+        self._gap_extra: F64 | None = None
+        self.in_camera_gap = False
+        self._gap_marker: tuple[int, int] | None = None
         if baseline is Baseline.VIO_IP and initial_pose is None:
             raise ValueError("the vio-ip baseline needs the initial pose")
 
@@ -209,7 +231,45 @@ class Fusion:
 
         ``vio_status`` (None: tracking) and ``cov_odom`` (the VIO's 6x6 ``[rotation, position]`` pose
         covariance or its 3x3/2x2 position block; optional) say when the odometry runs without vision:
-        then the covariance grows with time (module docstring)."""
+        then the covariance grows with time (module docstring). After a camera gap the gap's uncertainty
+        stays on the states until the fusion accepts a correction the gap's drift does not share (an
+        instant or registration fix, or a re-anchoring: the anchored corrector maps the same odometry)."""
+        self.in_camera_gap = False
+        return self._with_gap(self._propagate(t_ns, p_odom, vio_status, cov_odom))
+
+    def on_camera_gap(self, t_ns: int, p_odom: F64, var_m2: float, since_frame_ns: int) -> FusedState:
+        """The state at ``t_ns`` while no camera frame comes, from the odometry's IMU prediction ``p_odom``
+        whose position error since the last frame (``since_frame_ns`` ago) has variance ``var_m2``
+        (:func:`camera_gap_variance`), added to the fused covariance. The status is the fusion's
+        (``aligned`` stays ``aligned``: the alignment is not in doubt, the std says how far the position may
+        be off, and consumers such as the MAVLink output gate on it)."""
+        if not self.in_camera_gap:
+            self.counts.camera_gaps += 1
+        self.in_camera_gap = True
+        self.counts.gap_rows += 1
+        self.counts.longest_camera_gap_ns = max(self.counts.longest_camera_gap_ns, int(since_frame_ns))
+        self._gap_extra = float(var_m2) * np.eye(2)
+        self._gap_marker = None
+        return self._with_gap(self._propagate(t_ns, p_odom))
+
+    def _corrections(self) -> tuple[int, int]:
+        c = self.counts
+        return int(c.updates.get("instant", 0) + c.updates.get("registration", 0)), int(c.reanchors)
+
+    def _with_gap(self, st: FusedState) -> FusedState:
+        if self._gap_extra is None:
+            return st
+        if not self.in_camera_gap:
+            mark = self._corrections()
+            if self._gap_marker is None:
+                self._gap_marker = mark
+            elif mark != self._gap_marker:  # corrected since the gap: the fused covariance holds again
+                self._gap_extra = None
+                return st
+        return replace(st, cov=st.cov + self._gap_extra)
+
+    def _propagate(self, t_ns: int, p_odom: F64, vio_status: VioStatus | None = None,
+                   cov_odom: F64 | None = None) -> FusedState:
         p = np.asarray(p_odom, float)[:3]
         self.counts.frames += 1
         vs = VioStatus.TRACKING if vio_status is None else VioStatus(vio_status)
@@ -433,6 +493,23 @@ class Fusion:
             return None
         return self.alignment.yaw + yaw_odom_body
 
+    def on_registration_heading(self, yaw_map_odom: float) -> None:
+        """The map yaw of the odom frame an accepted registration implies (``query.registration_yaw_map_odom``)."""
+        self.registration_yaw_map_odom = float(yaw_map_odom)
+
+    def query_heading(self, yaw_odom_body: float, *, registration: bool = True
+                      ) -> tuple[float | None, HeadingSource | None]:
+        """Map yaw of the body to orthorectify a keyframe with, and where it came from: the alignment's;
+        before the track is anchored (``registration``) the last accepted registration's, the best heading
+        estimate until then; ``(None, None)`` when neither is known (the query falls back to the compass
+        or a search)."""
+        yaw = self.heading_yaw_map_body(yaw_odom_body)
+        if yaw is not None:
+            return yaw, HeadingSource.ALIGNMENT
+        if registration and self.registration_yaw_map_odom is not None:
+            return self.registration_yaw_map_odom + yaw_odom_body, HeadingSource.REGISTRATION
+        return None, None
+
     # --- internals ----------------------------------------------------------------------------------
     def _now_odom(self, fallback: F64) -> F64:
         return self._p_last if self._p_last is not None else fallback
@@ -529,6 +606,17 @@ class Fusion:
 
     def _count(self, kind: Corrector, accepted: bool) -> None:
         (self.counts.updates if accepted else self.counts.rejections)[kind.value] += 1
+
+
+def camera_gap_variance(dt_s: float, cov_pred: F64, velocity_sigma_mps: float, accel_sigma_mps2: float) -> float:
+    """Horizontal position variance (m^2, isotropic) of an odometry prediction ``dt_s`` after the last frame:
+    the prediction's own covariance (white-noise preintegration, ``cov_pred``, 3x3 odom frame: its largest
+    horizontal eigenvalue, as the odometry's horizontal axes are not the map's before the alignment) plus
+    ``(sigma_v t)^2 + (0.5 sigma_a t^2)^2`` for the velocity error of the last state and the acceleration the
+    prediction leaves unmodelled."""
+    c = np.asarray(cov_pred, float)[:2, :2]
+    lam = float(np.max(np.linalg.eigvalsh(0.5 * (c + c.T)))) if np.isfinite(c).all() else 0.0
+    return max(lam, 0.0) + (velocity_sigma_mps * dt_s) ** 2 + (0.5 * accel_sigma_mps2 * dt_s * dt_s) ** 2
 
 
 def _horizontal_var(cov: F64 | None) -> float | None:

@@ -76,6 +76,12 @@ class VioEstimator:
         self._align_pim: gtsam.PreintegratedImuMeasurements | None = None
         self._align_down: F64 | None = None
 
+    @property
+    def keyframe_state(self) -> KfState | None:
+        """The smoothed state of the last keyframe once the estimator has started (None before): what an
+        IMU-only prediction between frames starts from (:class:`runtime.vio.predict.ImuPredictor`)."""
+        return self._last_kf if self.backend.started else None
+
     # --- inputs --------------------------------------------------------------------------------------
     def feed_imu(self, t_ns: int, gyro: F64, acc: F64) -> None:
         self.imu.add(int(t_ns), gyro, acc)
