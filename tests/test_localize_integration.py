@@ -152,6 +152,8 @@ def test_registration_heading_orients_the_next_queries(world: dict[str, Path], k
     to the true one (without the feedback they keep the compass error)."""
     from runtime.flight import Flight
     from runtime.localize import pipeline as pl
+    from runtime.localize.fusion import HeadingSource
+    from runtime.localize.vio_ip import initial_pose_from_truth
     from runtime.pack import MapPack
 
     flight = world["dir"] / "flight_bad_compass"
@@ -168,7 +170,7 @@ def test_registration_heading_orients_the_next_queries(world: dict[str, Path], k
 
         def query(job: Any) -> Any:
             r = q(job)
-            jobs.append((job, r.extra["yaw_map_body"]))
+            jobs.append((job, r.yaw_map_body))
             return r
 
         return query
@@ -178,11 +180,12 @@ def test_registration_heading_orients_the_next_queries(world: dict[str, Path], k
     fl = Flight.open(flight)
     pack = MapPack.open(world["pack_a"], verify=False)
 
-    def errors_deg(source: str) -> list[float]:
+    def errors_deg(source: HeadingSource) -> list[float]:
         out = []
         for job, yaw in jobs:
-            if job.heading_source == source or (source == "compass" and job.yaw_map_body is None):
-                d = yaw - pl._initial_pose_from_truth(fl, pack, job.t_ns)[1]
+            if (job.yaw_map_body is not None and job.heading_source is source) or \
+                    (source is HeadingSource.COMPASS and job.yaw_map_body is None):
+                d = yaw - initial_pose_from_truth(fl, pack, job.t_ns)[1]
                 out.append(abs(math.degrees(math.atan2(math.sin(d), math.cos(d)))))
         return out
 
@@ -193,9 +196,9 @@ def test_registration_heading_orients_the_next_queries(world: dict[str, Path], k
         doc = pl.run(conf, pl.RunInputs(world["pack_a"], flight, world["dir"] / f"head_{feedback}"), odometry=odo)
         srcs[feedback] = doc["counts"]["heading_sources"]
         if feedback:
-            fed, compass_fed = errors_deg("registration"), errors_deg("compass")
+            fed, compass_fed = errors_deg(HeadingSource.REGISTRATION), errors_deg(HeadingSource.COMPASS)
         else:
-            compass_only = errors_deg("compass")
+            compass_only = errors_deg(HeadingSource.COMPASS)
     assert srcs[True].get("compass", 0) >= 1 and srcs[True].get("registration", 0) >= 2
     assert "registration" not in srcs[False]
     assert min(compass_fed + compass_only) > 8.0  # the compass error the queries start with
@@ -205,15 +208,19 @@ def test_registration_heading_orients_the_next_queries(world: dict[str, Path], k
 
 def test_registration_yaw_sign_convention() -> None:
     from runtime.frames import rot_z
-    from runtime.localize.pipeline import registration_yaw_map_odom
+    from runtime.localize.fusion import HeadingSource
+    from runtime.localize.query import QueryResult, RegistrationOutcome, registration_yaw_map_odom
 
     R_odom_body = rot_z(0.3)
     # the query assumed map yaw 1.0 rad; the registration says the true heading is 10 deg clockwise of it
-    extra = {"yaw_map_body": 1.0, "registration": {"ok": True, "heading_correction_deg": 10.0}}
-    y = registration_yaw_map_odom(extra, R_odom_body)
+    ok = RegistrationOutcome(True, None, 40, 10.0, np.zeros(2), np.eye(2))
+    res = QueryResult(np.zeros(1, np.int64), np.ones(1), np.zeros((1, 2)), HeadingSource.COMPASS, 1.0, 60.0, None, ok)
+    y = registration_yaw_map_odom(res, R_odom_body)
     assert y == pytest.approx(1.0 - math.radians(10.0) - 0.3)
-    assert registration_yaw_map_odom({**extra, "registration": {"ok": False, "heading_correction_deg": 1.0}},
-                                     R_odom_body) is None
+    refused = RegistrationOutcome(False, "few-inliers", 3, 1.0)
+    assert registration_yaw_map_odom(QueryResult(res.tile_ids, res.scores, res.en_map, HeadingSource.COMPASS, 1.0,
+                                                 60.0, None, refused), R_odom_body) is None
+    assert res.registered is not None and QueryResult(res.tile_ids, res.scores, res.en_map).registered is None
 
 
 # --- 4. --bag ---------------------------------------------------------------------------------------------------
