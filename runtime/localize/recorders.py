@@ -11,15 +11,22 @@ import contextlib
 import dataclasses
 import os
 import shutil
-from collections.abc import Iterator
-from dataclasses import dataclass, field
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from runtime.config import to_dict
+from runtime.errors import LocalizationError
+from runtime.localize.conf import RunConf
+from runtime.localize.odometry import RecordedOdometry, VioOdometry, vio_conf_for
 from runtime.localize.worker import Durations
 from runtime.types import F64, VioStatus
+
+if TYPE_CHECKING:
+    from runtime.localize.loop import FrameLoop
 
 TRUTH_DIR = "truth"
 RETRIEVALS_CSV = "retrievals.csv"
@@ -208,3 +215,80 @@ class TruthLog:
     def close(self) -> Path:
         self._csv.close()
         return self.path
+
+
+# --- the run's report (run.json) ------------------------------------------------------------------------
+def start_report(rc: RunConf, inputs: Any, spec: Any, source: Any, pack: Any, odo: Any, n_known: int | None,
+                 notes: list[str], meta: dict[str, Any], version: int) -> dict[str, Any]:
+    """``run.json`` as the run starts (``complete`` False): the whole resolved configuration, the VIO's with
+    the flight's calibration (what the VIO runs with), so that ``foundloc run --conf run.json`` repeats it."""
+    flight = getattr(source, "flight", None)
+    # what `foundloc eval OUT` scores against by default: the flight folder; for a bag, OUT/truth once written
+    # (the recording itself until then, which eval refuses by name when it holds no truth)
+    truth_path = getattr(flight, "path", None) if flight is not None else spec.path
+    vio = odo.vio.conf if isinstance(odo, VioOdometry) else vio_conf_for(source, rc.vio)
+    return {
+        "version": version,
+        "pack": {"path": str(inputs.pack), "pack_id": pack.pack_id, "crs_epsg": pack.crs.to_epsg(),
+                 "stride_m": float(pack.grid.stride_m)},
+        "flight": {"path": str(truth_path) if truth_path is not None else None, "frames": n_known,
+                   "metadata": getattr(source, "metadata", None) or {}},
+        "source": spec.describe(),
+        "retrievals": str(inputs.retrievals) if inputs.retrievals else None,
+        "config": to_dict(replace(rc, vio=vio)),
+        "config_requested": to_dict(rc),
+        "odometry": odo.name,
+        "odometry_replay": str(odo.path) if isinstance(odo, RecordedOdometry) else None,
+        "complete": False,
+        "notes": notes,
+        **meta,
+    }
+
+
+def finish_report(doc: dict[str, Any], loop: FrameLoop, inputs: Any, spec: Any,
+                  external: Sequence[Any], wall: float, notes: list[str]) -> None:
+    """``run.json`` of the finished run: counts, timings, errors (refuses a run that produced no track)."""
+    st, worker, writer = loop.state, loop.worker, loop.writer
+    doc["flight"]["frames"] = st.n_seen
+    where = inputs.flight if inputs.flight is not None else spec.path
+    if st.n_seen < 2:
+        raise LocalizationError(f"{where}: the source delivered {st.n_seen} camera frames; need at least 2",
+                                hint="check the camera (topic, device) or the recording")
+    if st.fusion is None:  # only VIO+IP waits for the VIO: it never initialised on this (short) flight
+        raise LocalizationError(f"{where}: the VIO did not initialise in {st.n_seen} frames, so the vio-ip "
+                                "baseline has no known initial pose to start from", hint="use a longer flight")
+    assert st.t0 is not None and st.t_last_frame is not None
+    duration = (st.t_last_frame - st.t0) * 1e-9
+    c = st.fusion.counts
+    timings = loop.timer.summary()
+    if loop.frame_latency.n:
+        timings["frame_latency"] = loop.frame_latency.summary()
+    if worker is not None:
+        timings["vpr_query"] = worker.stats.busy_s.summary()
+    doc.update(
+        complete=True,
+        interrupted=st.interrupted,
+        wall_s=wall,
+        flight_duration_s=duration,
+        real_time_factor=duration / wall if wall > 0 else None,
+        first_fix_s=(st.fusion.first_fix_ns - st.t0) * 1e-9 if st.fusion.first_fix_ns is not None else None,
+        timings=timings,
+        counts={
+            "frames": c.frames - c.gap_rows, "retrievals": c.retrievals, "filtered_out": c.filtered_out,
+            "alignments": c.alignments, "trusted_alignments": c.trusted_alignments, "reanchors": c.reanchors,
+            "lost_events": c.lost_events, "updates": c.updates, "rejections": c.rejections,
+            "keyframes_submitted": worker.stats.submitted if worker else len(external),
+            "keyframes_dropped": worker.stats.dropped if worker else 0,
+            "vpr_failures": worker.stats.failed if worker else 0, "late_frames": st.late_frames,
+            "vio_resets": st.n_resets, "registered": st.n_registered, "heading_sources": st.heading_sources,
+            "vpr_restarts": worker.stats.restarts if worker else 0, "bad_frames": st.n_bad,
+            "output_write_errors": writer.write_errors + loop.retrieval_log.errors + loop.odometry_log.errors,
+            "output_rows_lost": writer.rows_lost,
+            "camera_frames": st.n_seen, "camera_gaps": c.camera_gaps, "gap_rows": c.gap_rows,
+            "longest_camera_gap_s": c.longest_camera_gap_ns * 1e-9,
+        },
+        vpr_errors=st.vpr_errors,
+        frame_errors=st.bad_frames,
+    )
+    if loop.odometry_log.errors:
+        notes.append(f"odometry.npz not written: {loop.odometry_log.last_error}")
