@@ -95,7 +95,10 @@ def pipeline_conf(baseline: Baseline | str = Baseline.FULL, **settings: Any) -> 
 
 def run_conf(pipeline: PipelineConf) -> RunConf:
     """The run configuration of a pipeline configuration alone (the VIO of its preset, default VPR)."""
-    return resolve_run_conf({"pipeline": to_dict(pipeline)})
+    if pipeline.vio_preset not in VIO_PRESETS:
+        raise ConfigError("pipeline.vio_preset", f"unknown preset {pipeline.vio_preset!r}",
+                          hint=f"choose one of {sorted(VIO_PRESETS)}")
+    return RunConf(pipeline, resolve(VioConf, VIO_PRESETS[pipeline.vio_preset]), VprRunConf())
 
 
 def resolve_run_conf(*layers: Mapping[str, Any] | None) -> RunConf:
