@@ -243,3 +243,44 @@ def test_conf_file_layers_and_option_errors(world: dict[str, Path], first_run: P
     assert res.exit_code == 2 and "--vio-preset" in res.output and "default" in res.output
     res = _cli("--conf", tmp_path / "missing.yaml", "--out", tmp_path / "x", *replay)
     assert res.exit_code == 2 and "--conf" in res.output
+
+
+def test_imu_prediction_api(world: dict[str, Path]) -> None:
+    """``runtime.vio.predict``: nothing before the VIO starts; then a finite pose whose covariance grows with
+    the time since the last frame, the same whether the integration was extended piece by piece or redone."""
+    from runtime.localize.conf import PipelineConf
+    from runtime.localize.odometry import VioOdometry
+    from runtime.sources import CameraFrame, SourceSpec
+    from runtime.types import VioStatus
+    from runtime.vio.predict import ImuPredictor
+
+    source = SourceSpec(flight=world["flight"]).open(decode_images=True)
+    odo = VioOdometry(source, PipelineConf())
+    assert odo.vio.keyframe_state is None and ImuPredictor(odo.vio).predict(10**18) is None
+    n, tracked, t_last = 0, 0, 0
+    stream = iter(source)
+    for s in stream:
+        if isinstance(s, CameraFrame):
+            _, status = odo.frame(n, s.t_ns, s.image)
+            n, t_last = n + 1, s.t_ns
+            tracked += status is VioStatus.TRACKING
+            if tracked >= 10:
+                break
+        else:
+            odo.feed(s)
+    assert tracked >= 10 and odo.vio.keyframe_state is not None
+    for s in stream:  # one more second of IMU, no frames
+        if not isinstance(s, CameraFrame):
+            odo.feed(s)
+        if s.t_ns > t_last + 1_000_000_000:
+            break
+    source.close()
+    pred = ImuPredictor(odo.vio)
+    steps = [pred.predict(t_last + k * 100_000_000) for k in range(1, 9)]
+    assert all(p is not None and np.isfinite(p.T_odom_body).all() for p in steps)
+    var = [float(np.trace(p.cov_p_odom)) for p in steps if p is not None]
+    assert np.all(np.diff(var) > 0)
+    pred.reset()
+    fresh = pred.predict(t_last + 800_000_000)
+    assert fresh is not None and steps[-1] is not None
+    np.testing.assert_allclose(fresh.T_odom_body, steps[-1].T_odom_body, atol=1e-6)
