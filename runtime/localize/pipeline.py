@@ -133,8 +133,7 @@ def _run(rc: RunConf, inputs: RunInputs, spec: Any, source: Any, pack: Any, *, s
     out.mkdir(parents=True, exist_ok=True)
     odo = odometry if odometry is not None else make_odometry(source, rc.vio)
     # make_query is looked up here, in this module, so a caller can wrap the keyframe query
-    query_fn = None if no_vpr else make_query(pack, source, conf, threads=rc.vpr.threads,
-                                              exact_index=rc.vpr.exact_index)
+    query_fn = None if no_vpr else make_query(pack, source, rc)
     external = _external_retrievals(inputs.retrievals, pack) if inputs.retrievals is not None else []
     notes = _check_registration(pack, conf, query_fn is not None, say)
     doc = start_report(rc, inputs, spec, source, pack, odo, n_known, notes, meta, VERSION)

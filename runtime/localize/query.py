@@ -17,12 +17,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from runtime.frames import rot_z
+from runtime.localize.conf import PipelineConf, RunConf, VprRunConf
 from runtime.localize.fusion import Baseline, Fusion, HeadingSource
 from runtime.pack.format import TILE_IMAGES
 from runtime.types import F64, FixStatus
 
 if TYPE_CHECKING:
-    from runtime.localize.conf import PipelineConf
     from runtime.vpr.large import RegionResult
 
 
@@ -124,8 +124,7 @@ def _scalar(x: Any) -> float:
     return float(np.asarray(x).reshape(-1)[0])
 
 
-def make_query(pack: Any, flight: Any, conf: PipelineConf, *, threads: int | None = None,
-               exact_index: bool = False) -> Callable[[QueryJob], QueryResult]:
+def make_query(pack: Any, flight: Any, conf: PipelineConf | RunConf) -> Callable[[QueryJob], QueryResult]:
     """Keyframe -> top-K tiles with :class:`runtime.vpr.retrieval.Retriever`.
 
     The keyframe is orthorectified to a north-up view at the pack's ground resolution, centred on the point
@@ -135,17 +134,20 @@ def make_query(pack: Any, flight: Any, conf: PipelineConf, *, threads: int | Non
     prior in the job (after a trusted alignment) the tiles near it are searched first (``conf.region``,
     :class:`runtime.vpr.large.RegionSearch`); ``QueryResult.region`` says how each query was answered.
     ``conf.onnx_model`` describes with that ONNX export instead of torch (refused unless it is the pack's
-    extractor). ``threads`` and ``exact_index``: :class:`runtime.localize.conf.VprRunConf`.
+    extractor). ``conf``: the pipeline configuration, or the whole run configuration (its ``vpr`` section,
+    :class:`runtime.localize.conf.VprRunConf`, tunes the pack's extractor and index).
     """
     from runtime.vpr.large import RegionSearch
     from runtime.vpr.retrieval import Retriever
 
+    vpr = conf.vpr if isinstance(conf, RunConf) else VprRunConf()
+    conf = conf.pipeline if isinstance(conf, RunConf) else conf
     onnx = None
     if conf.onnx_model is not None:
         from runtime.features.onnx_backend import open_for_pack
 
         onnx = open_for_pack(conf.onnx_model, pack)
-    retriever = Retriever.from_pack(pack, extractor=onnx, threads=threads, exact=exact_index)
+    retriever = Retriever.from_pack(pack, extractor=onnx, threads=vpr.threads, exact=vpr.exact_index)
     region = RegionSearch(retriever.index, pack.grid, pack.tiles, conf.region)
     use_reg = conf.registration and conf.baseline is Baseline.FULL and can_register(pack)
     n_rot = max(1, int(retriever.conf.query.n_rotations))
