@@ -81,9 +81,21 @@ def test_unconstrained_alignment_is_degenerate_on_collinear_track() -> None:
     R, t, S = align_rigid_3d(p_odom, q3_noisy)
     # The cross-covariance of a line has rank one: the rotation about the line is not determined ...
     assert S[1] / S[0] < 1e-2
-    # ... and noise chooses it: the aligned "up" axis leaves gravity by far more than the constrained error.
-    tilt = math.degrees(math.acos(np.clip((R @ np.array([0, 0, 1.0]))[2], -1, 1)))
-    assert tilt > 10.0
+    # ... every rotation about the line fits exactly as well, tilted off gravity as it may be (which one the SVD
+    # returns is the solver's choice, left to noise and the machine's LAPACK)
+    u = p_odom[-1] - p_odom[0]
+    u /= np.linalg.norm(u)
+    pb, qb = p_odom.mean(0), q3_noisy.mean(0)
+
+    def cost_and_tilt(R_fit: np.ndarray) -> tuple[float, float]:
+        r = (p_odom - pb) @ R_fit.T + qb - q3_noisy
+        return float(np.sum(r**2)), math.degrees(math.acos(np.clip((R_fit @ np.array([0, 0, 1.0]))[2], -1, 1)))
+
+    K = np.array([[0, -u[2], u[1]], [u[2], 0, -u[0]], [-u[1], u[0], 0]])
+    about_line = [np.eye(3) + math.sin(a) * K + (1 - math.cos(a)) * K @ K for a in np.radians([0, 30, 90])]
+    fits = [cost_and_tilt(R @ Ra) for Ra in about_line]
+    assert max(c for c, _ in fits) - min(c for c, _ in fits) < 1e-6 * fits[0][0]
+    assert max(tilt for _, tilt in fits) > 25.0
     # With a gravity-aligned altitude the 3-D fit of a line still succeeds on the line itself
     assert np.linalg.norm((R @ p_odom[-1] + t)[:2] - q3[-1, :2]) < 20.0
 
