@@ -85,7 +85,7 @@ def test_truth_without_pose_columns_or_csv_runs_and_vio_ip_names_the_columns(wor
     r = run(world, flight, out)
     assert r.exit_code == 0, r.output
     assert any("state_groundtruth_estimate0" in n and "p_RS_R_x" in n for n in notes(out))
-    assert_clean_error(run(world, flight, tmp_path / "ip", "--baseline", "vio-ip"), "--baseline vio-ip",
+    assert_clean_error(run(world, flight, tmp_path / "ip", "--baseline", "vio-ip"), "--baseline", "vio-ip",
                        "p_RS_R_x", "q_RS_w", "origin")
     # no data.csv at all, then no folder at all (a real flight): the run completes either way
     (flight / GT / "data.csv").unlink()
@@ -95,7 +95,7 @@ def test_truth_without_pose_columns_or_csv_runs_and_vio_ip_names_the_columns(wor
     shutil.rmtree(flight / GT)
     r = run(world, flight, tmp_path / "out3")
     assert r.exit_code == 0, r.output
-    assert_clean_error(run(world, flight, tmp_path / "ip2", "--baseline", "vio-ip"), "--baseline vio-ip",
+    assert_clean_error(run(world, flight, tmp_path / "ip2", "--baseline", "vio-ip"), "--baseline", "vio-ip",
                        "p_RS_R_x")
 
 

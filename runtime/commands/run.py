@@ -39,7 +39,7 @@ import typer
 
 from runtime.cli_common import OnnxOpt, OverwriteOpt, PacksOpt, error_boundary, option_errors
 from runtime.config import to_dict
-from runtime.errors import ConfigError
+from runtime.errors import ConfigError, ExtractorMismatchError
 from runtime.localize.conf import RunConf, pipeline_conf, read_conf_file, resolve_run_conf
 from runtime.localize.fusion import Baseline
 from runtime.localize.pack_choice import PackCandidates, PackRequest, choose_pack, pack_candidates
@@ -221,7 +221,12 @@ def command(
         if _already_done(o, o.out, conf, found, spec):
             typer.echo(f"{o.out}: already localized with this configuration (use --overwrite to redo)")
             return
-        _run(o, o.out, conf, found, spec, bag_meta)
+        try:
+            _run(o, o.out, conf, found, spec, bag_meta)
+        except ExtractorMismatchError as exc:
+            if conf.pipeline.onnx_model is None:
+                raise
+            raise ConfigError("--onnx", exc.message, hint=exc.hint) from None
 
 
 def _resolve(o: RunOptions) -> RunConf:
