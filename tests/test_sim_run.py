@@ -122,6 +122,9 @@ def test_conditions_move_the_image_the_documented_way(small_map: Path) -> None:
     warm = _frame(gmap, light=Light.LOW_SUN)
     assert (warm[..., 0] - warm[..., 2]).mean() > (base[..., 0] - base[..., 2]).mean() + 0.03
     assert np.array_equal(_frame(gmap, season=Season.DRY, strength=0.0), base)
+    dusk = _frame(gmap, light=Light.DUSK)  # darker, flatter and bluer than noon
+    assert dusk.mean() < base.mean() - 0.05 and dusk.std() < 0.8 * base.std()
+    assert (dusk[..., 2] - dusk[..., 0]).mean() > (base[..., 2] - base[..., 0]).mean() + 0.01
 
 
 def test_cli_simulate(small_map: Path, tmp_path: Path) -> None:
@@ -138,7 +141,9 @@ def test_cli_simulate(small_map: Path, tmp_path: Path) -> None:
     meta = yaml.safe_load((out / "flight.yaml").read_text())
     assert meta["conditions"] == {"season": "autumn", "light": "low-sun", "weather": "haze", "style": "camera",
                                   "strength": 1.0, "altitude_m": 40.0, "climb_to_m": 45.0, "pattern": "lawnmower",
-                                  "loops": 1, "speed_mps": 8.0, "heading": "track"}
+                                  "loops": 1, "speed_mps": 8.0, "heading": "track", "imu_grade": "industrial",
+                                  "accel_calibration": True, "camera_rate_hz": 24.0,
+                                  "distortion": [-0.06, 0.008, 0.0, 0.0], "wind_mps": 3.0}
     assert fl.gnss_cam is not None
     speed = np.linalg.norm(np.diff(fl.groundtruth.p_enu[:, :2], axis=0), axis=1) * 200  # type: ignore[union-attr]
     assert np.median(speed) == pytest.approx(8.0, rel=0.1)

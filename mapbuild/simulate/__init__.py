@@ -17,12 +17,14 @@ In memory, without writing a flight (tests, benchmarks)::
 """
 
 from mapbuild.simulate.config import (
+    IMU_GRADES,
     AppearanceConf,
     CameraConf,
     DynamicsConf,
     HeadingMode,
     ImageFormat,
     ImuConf,
+    ImuGrade,
     Light,
     Pattern,
     Season,
@@ -31,13 +33,15 @@ from mapbuild.simulate.config import (
     Style,
     TrajectoryConf,
     Weather,
+    imu_grade_conf,
     load_conf,
 )
 from mapbuild.simulate.simulator import Simulation, camera_from_conf, run
 
 __all__ = [
-    "AppearanceConf", "CameraConf", "DynamicsConf", "HeadingMode", "ImageFormat", "ImuConf", "Light", "Pattern",
+    "IMU_GRADES", "AppearanceConf", "CameraConf", "DynamicsConf", "HeadingMode", "ImageFormat", "ImuConf",
+    "ImuGrade", "Light", "Pattern",
     "Season", "SensorsConf", "SimConf", "Simulation", "Style", "TrajectoryConf", "Weather", "camera_from_conf",
-    "load_conf",
+    "imu_grade_conf", "load_conf",
     "run",
 ]

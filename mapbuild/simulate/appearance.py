@@ -86,6 +86,10 @@ LIGHT: dict[Light, dict[str, float]] = {
     Light.LOW_SUN: {"exposure_ev": -0.7, "wb_mired_shift": 110.0, "sun_gradient": 0.35, "gamma": 1.1,
                     "contrast": 1.1},
     Light.CLOUD_SHADOWS: {"cloud_shadow_cover": 0.4, "cloud_shadow_depth": 0.55, "cloud_shadow_scale_m": 90.0},
+    # Civil twilight: only blue skylight, no shadows; auto exposure runs out of range (under-exposed, high
+    # gain: the shot noise of few photo-electrons), flat and desaturated.
+    Light.DUSK: {"exposure_ev": -0.9, "gamma": 1.1, "wb_mired_shift": -70.0, "contrast": 0.8,
+                 "saturation": 0.6},
 }
 WEATHER: dict[Weather, dict[str, float]] = {
     Weather.CLEAR: {},

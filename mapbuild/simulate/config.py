@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from runtime.config import coerce_fields, resolve
+from runtime.errors import ConfigError
 
 
 class Pattern(enum.Enum):
@@ -39,6 +40,7 @@ class Light(enum.Enum):
     DIM = "dim"  # under-exposed, noisy
     LOW_SUN = "low-sun"  # warm, darker, brightness gradient across the frame
     CLOUD_SHADOWS = "cloud-shadows"  # large soft moving-cloud shadows on the ground
+    DUSK = "dusk"  # after sunset: dark, flat, cool skylight, high sensor gain (noisy), longer exposure
 
 
 class Weather(enum.Enum):
@@ -51,6 +53,14 @@ class Weather(enum.Enum):
 class Style(enum.Enum):
     SATELLITE = "satellite"  # the drone sees the map's own colours and sharpness
     CAMERA = "camera"  # a drone camera's response: sharper, different tone curve and colour matrix
+
+
+class ImuGrade(enum.Enum):
+    """Named IMU sensor grades (numbers in :data:`IMU_GRADES` and docs/sensors.md)."""
+
+    TACTICAL = "tactical"  # fibre-optic gyros, servo accelerometers
+    INDUSTRIAL = "industrial"  # a good MEMS unit (Epson M-G365 class): the simulator's defaults
+    CONSUMER = "consumer"  # a flight-controller MEMS chip (MPU/ICM/BMI class), as on most small drones
 
 
 class ImageFormat(enum.Enum):
@@ -101,8 +111,14 @@ class CameraConf:
     height: int = 512
     hfov_deg: float = 100.0
     rate_hz: float = 24.0
-    distortion: tuple[float, float, float, float] = (-0.06, 0.008, 0.0, 0.0)
-    mount_pitch_deg: float = 0.0  # forward tilt of the mount (0 = nadir)
+    distortion: tuple[float, float, float, float] = (-0.06, 0.008, 0.0, 0.0)  # k1, k2, p1, p2 (radial-tangential)
+    # Mounting (written as the camera's T_BS): at zero the camera looks straight down with image-up =
+    # body-forward (x); the tilts rotate it about body y (pitch, positive forward) and body x (roll,
+    # positive to the right); yaw turns the image about the optical axis (positive: image-up turns
+    # from body-forward towards body-right).
+    mount_pitch_deg: float = 0.0
+    mount_roll_deg: float = 0.0
+    mount_yaw_deg: float = 0.0
     lever_arm_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # camera position in the body frame
     exposure_ms: float = 4.0  # motion blur integrates over this time
     time_offset_ms: float = 0.0  # frames show the scene at t + offset but are stamped t (camera-IMU delay)
@@ -118,24 +134,63 @@ class CameraConf:
 
 @dataclass(frozen=True)
 class ImuConf:
-    """Defaults like an Epson M-G365 (datasheet: gyro angle random walk 0.08 deg/sqrt(h) = 2.3e-5 rad/s/sqrt(Hz),
-    bias instability 1.2 deg/h; accelerometer velocity random walk 0.025 m/s/sqrt(h) = 4.2e-4 m/s^2/sqrt(Hz),
-    bias instability 12 ug). The random walks are the usual Kalibr-style continuous densities derived from the
-    bias instabilities, rounded up."""
+    """The IMU. Defaults are the ``industrial`` grade (:data:`IMU_GRADES`), like an Epson M-G365 (datasheet:
+    gyro angle random walk 0.08 deg/sqrt(h) = 2.3e-5 rad/s/sqrt(Hz), bias instability 1.2 deg/h; accelerometer
+    velocity random walk 0.025 m/s/sqrt(h) = 4.2e-4 m/s^2/sqrt(Hz), bias instability 12 ug). The random walks
+    are the usual Kalibr-style continuous densities derived from the bias instabilities, rounded up.
 
+    ``grade`` names the preset the numbers came from; :func:`load_conf` expands a layer's ``imu.grade`` into
+    the preset's numbers (keys given beside it in the same layer win)."""
+
+    grade: ImuGrade = ImuGrade.INDUSTRIAL
     rate_hz: float = 200.0
     gyroscope_noise_density: float = 2.3e-5  # rad s^-1 Hz^-1/2
     gyroscope_random_walk: float = 1.0e-6  # rad s^-2 Hz^-1/2
     accelerometer_noise_density: float = 4.2e-4  # m s^-2 Hz^-1/2
     accelerometer_random_walk: float = 2.0e-5  # m s^-3 Hz^-1/2
-    gyro_bias_init_std: float = 5.0e-5  # rad/s, turn-on bias (about 10 deg/h)
-    accel_bias_const_std: float = 0.02  # m/s^2 per axis: a constant bias a calibration can remove
+    gyro_bias_init_std: float = 5.0e-5  # rad/s per axis, turn-on bias (about 10 deg/h)
+    accel_bias_const_std: float = 0.02  # m/s^2 per axis: a constant (turn-on) bias a calibration can remove
+    # m/s^2: when set, each axis's constant bias has a magnitude drawn uniformly in [lo, hi] and a random
+    # sign (instead of the Gaussian of accel_bias_const_std): a consumer chip's bias is rarely near zero
+    accel_bias_const_range: tuple[float, float] | None = None
     accel_bias_const: tuple[float, float, float] | None = None  # explicit constant bias (overrides the draw)
-    # m/s^2 per axis: error of the offline calibration of that constant bias, written as sensor.yaml
-    # ``accelerometer_bias`` (about 1 mg, what a calibration leaves after temperature and turn-on changes);
-    # None: no calibration is written (the VIO then assumes an uncalibrated bias about zero)
+    # Whether the flight carries an offline calibration of that constant bias (sensor.yaml
+    # ``accelerometer_bias``). Real flights usually do not: then nothing is written and the VIO must
+    # estimate the bias from the data.
+    accel_calibration: bool = True
+    # m/s^2 per axis: error of that calibration (what it leaves after temperature and turn-on changes);
+    # None also means no calibration
     accel_bias_calibration_std: float | None = 0.01
     noise: bool = True  # False: exact specific force and rate (no noise, no bias)
+
+
+# Sensor grades: overrides of ImuConf. Noise densities are white-noise densities (Allan deviation at 1 s
+# for a 1 Hz bandwidth), random walks the Kalibr-style bias random-walk densities. The numbers are from the
+# datasheets of each class's typical parts (docs/sensors.md gives the derivation).
+IMU_GRADES: dict[ImuGrade, dict[str, Any]] = {
+    # KVH 1750 class: gyro ARW 0.012 deg/sqrt(h) = 3.5e-6 rad/s/sqrt(Hz), bias instability 0.1 deg/h;
+    # accelerometer VRW 0.006 m/s/sqrt(h) = 1.0e-4 m/s^2/sqrt(Hz), turn-on bias about 0.5 mg
+    ImuGrade.TACTICAL: {
+        "gyroscope_noise_density": 3.5e-6, "gyroscope_random_walk": 1.0e-7,
+        "accelerometer_noise_density": 1.0e-4, "accelerometer_random_walk": 2.0e-6,
+        "gyro_bias_init_std": 5.0e-6, "accel_bias_const_std": 0.005, "accel_bias_calibration_std": 0.002,
+    },
+    ImuGrade.INDUSTRIAL: {},  # the ImuConf defaults
+    # MPU-6000 / ICM-20602 / BMI088 class: gyro noise 0.01 deg/s/sqrt(Hz) = 1.7e-4 rad/s/sqrt(Hz), turn-on
+    # bias 2e-3 rad/s (0.1 deg/s) per axis, bias instability about 10 deg/h; accelerometer noise
+    # 150 ug/sqrt(Hz) = 1.5e-3 m/s^2/sqrt(Hz), turn-on bias 3-6 mg (0.03-0.06 m/s^2) per axis
+    ImuGrade.CONSUMER: {
+        "gyroscope_noise_density": 1.7e-4, "gyroscope_random_walk": 2.0e-5,
+        "accelerometer_noise_density": 1.5e-3, "accelerometer_random_walk": 2.0e-4,
+        "gyro_bias_init_std": 2.0e-3, "accel_bias_const_range": (0.03, 0.06),
+        "accel_bias_calibration_std": 0.015,
+    },
+}
+
+
+def imu_grade_conf(grade: ImuGrade, **overrides: Any) -> ImuConf:
+    """The :class:`ImuConf` of ``grade`` with ``overrides`` on top."""
+    return resolve(ImuConf, {"grade": grade}, IMU_GRADES[grade], overrides)
 
 
 @dataclass(frozen=True)
@@ -187,6 +242,21 @@ def coerce(cls: type[Any], d: Mapping[str, Any]) -> dict[str, Any]:
     return coerce_fields(cls, d)
 
 
+def _expand_grade(layer: Mapping[str, Any]) -> dict[str, Any]:
+    """``layer`` with an ``imu.grade`` replaced by the grade's numbers under the layer's own ``imu`` keys."""
+    out = dict(layer)
+    imu = out.get("imu")
+    if isinstance(imu, Mapping) and imu.get("grade") is not None:
+        try:
+            grade = ImuGrade(imu["grade"])
+        except ValueError:
+            raise ConfigError("imu.grade", f"{imu['grade']!r} is not a sensor grade",
+                              hint=f"one of {[g.value for g in ImuGrade]}") from None
+        out["imu"] = {**IMU_GRADES[grade], **imu, "grade": grade}
+    return out
+
+
 def load_conf(*layers: Mapping[str, Any] | None) -> SimConf:
-    """:class:`SimConf` from mappings merged over the defaults (values may be plain YAML/JSON types)."""
-    return resolve(SimConf, *[coerce(SimConf, layer) if layer else None for layer in layers])
+    """:class:`SimConf` from mappings merged over the defaults (values may be plain YAML/JSON types).
+    A layer's ``imu.grade`` brings that grade's numbers (:data:`IMU_GRADES`) with it."""
+    return resolve(SimConf, *[coerce(SimConf, _expand_grade(layer)) if layer else None for layer in layers])

@@ -67,8 +67,12 @@ def simulate_imu(dyn: Dynamics, conf: ImuConf, rng: np.random.Generator, chunk: 
     bg_steps = rng.standard_normal((n, 3))
     ba_steps = rng.standard_normal((n, 3))
     bg0 = rng.standard_normal(3) * conf.gyro_bias_init_std
-    ba_const = (np.asarray(conf.accel_bias_const, float) if conf.accel_bias_const is not None
-                else rng.standard_normal(3) * conf.accel_bias_const_std)
+    ba_const = rng.standard_normal(3) * conf.accel_bias_const_std
+    if conf.accel_bias_const_range is not None:
+        lo, hi = conf.accel_bias_const_range
+        ba_const = np.sign(ba_const + (ba_const == 0)) * rng.uniform(lo, hi, 3)
+    if conf.accel_bias_const is not None:
+        ba_const = np.asarray(conf.accel_bias_const, float)
     if not conf.noise:
         zero = np.zeros((n, 3))
         return ImuSamples(t_ns, gyro_true.copy(), accel_true.copy(), gyro_true, accel_true, zero, zero.copy(),
@@ -86,7 +90,7 @@ def accel_bias_calibration(imu: ImuSamples, conf: ImuConf, seed: int) -> F64 | N
     """What an offline calibration of the IMU reports for its constant accelerometer bias (IMU frame): the
     true constant bias plus a calibration error of ``accel_bias_calibration_std`` per axis, or None when no
     calibration is simulated. Its own random stream (from ``seed``), so that it changes no other sensor."""
-    if conf.accel_bias_calibration_std is None:
+    if not conf.accel_calibration or conf.accel_bias_calibration_std is None:
         return None
     rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(202,)))
     err = rng.standard_normal(3) * float(conf.accel_bias_calibration_std) if conf.noise else np.zeros(3)

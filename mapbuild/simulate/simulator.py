@@ -31,7 +31,7 @@ from runtime.camera import PinholeRadTan
 from runtime.config import to_dict
 from runtime.flight import FlightWriter
 from runtime.flight import format as ff
-from runtime.frames import R_body_cam_nadir, make_T, rot_y
+from runtime.frames import R_body_cam_nadir, make_T, rot_x, rot_y, rot_z
 
 F64 = np.ndarray
 
@@ -42,7 +42,8 @@ def camera_from_conf(conf: CameraConf) -> PinholeRadTan:
         return dataclasses.replace(cam, rate_hz=cam.rate_hz or conf.rate_hz)
     cam = PinholeRadTan.from_hfov(conf.width, conf.height, conf.hfov_deg, rate_hz=conf.rate_hz,
                                   distortion=conf.distortion)
-    R_body_cam = rot_y(-math.radians(conf.mount_pitch_deg)) @ R_body_cam_nadir
+    R_body_cam = (rot_x(math.radians(conf.mount_roll_deg)) @ rot_y(-math.radians(conf.mount_pitch_deg))
+                  @ R_body_cam_nadir @ rot_z(math.radians(conf.mount_yaw_deg)))
     T = make_T(R_body_cam, conf.lever_arm_m)
     return dataclasses.replace(cam, T_body_cam=tuple(tuple(r) for r in T.tolist()))
 
@@ -219,7 +220,10 @@ def run(conf: SimConf | Mapping[str, Any] | None, ortho_path: str | Path, out_di
                 "strength": conf.appearance.strength, "altitude_m": conf.trajectory.altitude_m,
                 "climb_to_m": conf.trajectory.climb_to_m, "pattern": conf.trajectory.pattern.value,
                 "loops": conf.trajectory.loops, "speed_mps": conf.trajectory.speed_mps,
-                "heading": conf.dynamics.heading.value,
+                "heading": conf.dynamics.heading.value, "imu_grade": conf.imu.grade.value,
+                "accel_calibration": calib is not None, "camera_rate_hz": sim.camera.rate_hz,
+                "distortion": [sim.camera.k1, sim.camera.k2, sim.camera.p1, sim.camera.p2],
+                "wind_mps": conf.dynamics.wind_mps,
             },
             "map": {"path": str(ortho_path.resolve()), "sha256": sim.gmap.sha256, "epsg": sim.gmap.epsg,
                     "crs_wkt": sim.gmap.crs_wkt, "gsd_m": sim.gmap.gsd_m,
@@ -234,8 +238,9 @@ def run(conf: SimConf | Mapping[str, Any] | None, ortho_path: str | Path, out_di
             },
             "trajectory": sim.traj.info,
             "wind": {"mean_enu_mps": sim.dyn.wind_mean.tolist()},
-            "imu_biases": {"accel_const_mps2": imu.accel_bias_const.tolist(),  # the truth; the VIO reads sensor.yaml
-                           "accel_calibration_mps2": None if calib is None else calib.tolist(),
+            # the truth; the VIO reads only sensor.yaml (and a calibration only when one was made)
+            "imu_biases": {"accel_const_mps2": imu.accel_bias_const.tolist(),
+                           **({} if calib is None else {"accel_calibration_mps2": calib.tolist()}),
                            "gyro_initial_radps": imu.b_gyro[0].tolist()},
             "counts": {"frames": int(len(frame_t)) if conf.render else 0, "imu": int(len(imu.t_ns)),
                        "duration_s": float(sim.traj.duration)},
