@@ -7,7 +7,21 @@ beyond the paper), and the paper's rows replay its VIO poses and VPR candidates 
 method: filtering, alignment, EKF, no registration). Ave/SD are over the
 per-frame absolute errors of the column's flights from each method's first fix on.
 
-    python bench/table2.py [--quick] [--map GEOTIFF] [--work DIR] [--seeds N]
+Two sets of flights (``--set current|hard|both``):
+
+- ``current``: the paper's axes over one generated orthophoto with the simulator's default sensors
+  (industrial IMU with an offline accelerometer calibration, 10 Hz 320x256 camera in ``--quick``).
+- ``hard``: sensors as real small drones have them and ground a tracker finds hard: a consumer MEMS IMU
+  with no accelerometer calibration in the flight, a 20 Hz camera with radial distortion (k1 -0.06,
+  k2 0.008) on a slightly tilted mount, attitude into a 6 m/s wind, 70-95 m above ground. Columns:
+  ``fields`` (a real aerial survey: NAIP 2018 of North Dakota farmland and lakes, its ground scaled x0.2 to
+  1 m/px; the pack is built from the NAIP 2016 survey of the same place, so crops, water and sun really
+  changed, with 15 % of it cut out as holes), ``canopy`` (a generated closed forest canopy; the pack from the
+  same canopy with holes), ``dusk`` (the fields flight after sunset) and ``all`` (canopy at dusk, low sun
+  gradient, 10 m/s wind). Time to first fix is printed per set; a flight without any fix counts as its
+  whole duration in the "max" and is reported as "no fix".
+
+    python bench/table2.py [--quick] [--set both] [--map GEOTIFF] [--work DIR] [--seeds N]
 
 Paper anchor (DINO, real flights): FoundLoc 19.38 m average ATE (SD 6.11); VPR only 80.96; VIO+IP 24.18.
 """
@@ -29,7 +43,10 @@ sys.path.insert(0, str(REPO))
 METHODS = [("VIO+IP", "vio-ip"), ("VPR only", "vpr-only"), ("NF", "nf"), ("FoundLoc", "full"),
            ("FoundLoc + registration", "full+reg")]
 COLUMNS = ["season", "light", "altitude", "pattern", "weather", "all"]
-TTFF: dict[str, list[float]] = {}  # method -> time to first fix of every flight
+HARD_COLUMNS = ["fields", "canopy", "dusk", "all"]
+NAIP_FLOWN, NAIP_MAPPED = "m_4709963_se_14_1_20180716.tif", "m_4709963_se_14_1_20160816.tif"
+NAIP_SCALE = 0.2  # 5 m/px -> 1 m/px: a 934 x 724 m map
+TTFF: dict[str, list[float]] = {}  # method -> time to first fix of every flight (nan: never fixed)
 RTF: list[float] = []  # real-time factor of the full runs (inline VPR)
 
 
@@ -57,6 +74,49 @@ def conditions(column: str, duration_s: float, seed: int, quick: bool = False) -
     return base
 
 
+def hard_conditions(column: str, duration_s: float, seed: int, quick: bool = False) -> dict[str, Any]:
+    """A flight of the hard set: consumer IMU without calibration, 20 Hz distorted camera on a tilted mount,
+    wind, track heading (see the module docstring)."""
+    from mapbuild.simulate import HeadingMode, Light, Pattern
+
+    width, height = (320, 256) if quick else (640, 512)
+    canopy = column in ("canopy", "all")
+    conf: dict[str, Any] = {
+        "trajectory": {"pattern": Pattern.EIGHT, "altitude_m": 70.0 if canopy else 95.0, "speed_mps": 10.0,
+                       "duration_s": duration_s, "margin_m": 230.0 if canopy else 240.0},
+        "dynamics": {"heading": HeadingMode.TRACK, "wind_mps": 10.0 if column == "all" else 6.0,
+                     "gust_mps": 1.5},
+        "camera": {"rate_hz": 20.0, "width": width, "height": height, "distortion": (-0.06, 0.008, 0.0, 0.0),
+                   "mount_pitch_deg": 2.0, "mount_roll_deg": -1.5},
+        "imu": {"grade": "consumer", "accel_calibration": False},
+        "appearance": {"light": Light.DUSK} if column in ("dusk", "all") else {},
+        "seed": seed, "name": f"hard-{column}-s{seed}",
+    }
+    return conf
+
+
+def ensure_hard_maps(work: Path, shared: Path) -> dict[str, tuple[Path, Path]]:
+    """(map flown, map the pack is built from) per hard column; the packs' maps have holes."""
+    from mapbuild.simulate.testmaps import holed_copy, make_canopy_map, rescaled_copy
+
+    maps = work / "maps"
+    maps.mkdir(parents=True, exist_ok=True)
+    naip = shared / "naip_multitemporal"
+    flown, mapped = maps / "naip2018_x0.2.tif", maps / "naip2016_x0.2_holes.tif"
+    if not flown.exists():
+        rescaled_copy(naip / NAIP_FLOWN, flown, NAIP_SCALE)
+    if not mapped.exists():
+        rescaled_copy(naip / NAIP_MAPPED, maps / "naip2016_x0.2.tif", NAIP_SCALE)
+        holed_copy(maps / "naip2016_x0.2.tif", mapped, fraction=0.15, blob_m=60.0, seed=1)
+    canopy, canopy_holes = maps / "canopy_1000m.tif", maps / "canopy_1000m_holes.tif"
+    if not canopy.exists():
+        make_canopy_map(canopy, 1000.0, 0.5, seed=3)
+    if not canopy_holes.exists():
+        holed_copy(canopy, canopy_holes, fraction=0.15, blob_m=60.0, seed=2)
+    return {"fields": (flown, mapped), "dusk": (flown, mapped), "canopy": (canopy, canopy_holes),
+            "all": (canopy, canopy_holes)}
+
+
 def ensure_map(work: Path, map_path: Path | None, size_m: float) -> Path:
     if map_path is not None:
         return map_path
@@ -71,7 +131,7 @@ def ensure_map(work: Path, map_path: Path | None, size_m: float) -> Path:
 
 
 def run_column(column: str, ortho: Path, pack: Path, work: Path, duration_s: float, seeds: int,
-               quick: bool = False) -> dict[str, list[np.ndarray]]:
+               quick: bool = False, hard: bool = False) -> dict[str, list[np.ndarray]]:
     from mapbuild.simulate import run as simulate
     from runtime.commands.eval import evaluate_run
     from runtime.commands.run import build_conf
@@ -81,10 +141,12 @@ def run_column(column: str, ortho: Path, pack: Path, work: Path, duration_s: flo
 
     errs: dict[str, list[np.ndarray]] = {m: [] for _, m in METHODS}
     for seed in range(seeds):
-        fl = work / "flights" / f"{column}-s{seed}"
+        fl = work / "flights" / (f"hard-{column}-s{seed}" if hard else f"{column}-s{seed}")
         if not (fl / "mav0").is_dir():
-            simulate(conditions(column, duration_s, seed, quick), ortho, fl)
-        full_out = work / "runs" / f"{column}-s{seed}" / "full+reg"
+            conf = hard_conditions(column, duration_s, seed, quick) if hard else conditions(column, duration_s,
+                                                                                           seed, quick)
+            simulate(conf, ortho, fl)
+        full_out = work / "runs" / fl.name / "full+reg"
         t0 = time.perf_counter()
         doc = run_pipeline(build_conf(Baseline.FULL, sync_vpr=True), RunInputs(pack, fl, full_out))
         RTF.append(float(doc["real_time_factor"]))
@@ -98,7 +160,8 @@ def run_column(column: str, ortho: Path, pack: Path, work: Path, duration_s: flo
                              odometry=RecordedOdometry(full_out / "odometry.npz"))
             ev = evaluate_run(out, fl, pack, plots=False).evaluation
             errs[m].append(ev.errors[len(ev.errors) - ev.ate.n:])
-            TTFF.setdefault(m, []).append(ev.time_to_first_fix_s)
+            ttff = ev.time_to_first_fix_s
+            TTFF.setdefault(m, []).append(float("nan") if ttff is None else float(ttff))
     return errs
 
 
@@ -116,48 +179,106 @@ def markdown(results: dict[str, dict[str, list[np.ndarray]]]) -> str:
     return "\n".join(lines)
 
 
+def ttff_line(duration_s: float) -> str:
+    """Time to first fix per method: mean over the flights that got one, max with a flight that never did
+    counted as its whole duration, and how many never did."""
+    parts = []
+    for label, m in METHODS:
+        t = np.asarray(TTFF.get(m, []), float)
+        if not len(t):
+            continue
+        ok = np.isfinite(t)
+        mean = f"{t[ok].mean():.1f}" if ok.any() else "no fix"
+        worst = np.where(ok, t, duration_s).max()
+        parts.append(f"{label} {mean} ({worst:.1f}{'' if ok.all() else f', {int((~ok).sum())} without a fix'})")
+    return "; ".join(parts)
+
+
+def report(results: dict[str, dict[str, list[np.ndarray]]], title: str, duration_s: float) -> str:
+    lines = [title, "", markdown(results), ""]
+    means = []
+    for label, m in METHODS:
+        v = [np.concatenate(results[c][m]).mean() for c in results if results[c][m]
+             and len(np.concatenate(results[c][m]))]
+        means.append(f"{label} {np.mean(v):.2f} m" if v else f"{label} n/a")
+    lines.append("Mean ATE over the columns: " + "; ".join(means))
+    lines.append("Time to first fix [s], mean (max) over the flights: " + ttff_line(duration_s))
+    lines.append(f"Real-time factor of the full runs (VPR inline, on this machine): mean {np.mean(RTF):.2f}, "
+                 f"min {np.min(RTF):.2f}")
+    return "\n".join(lines)
+
+
+def summary(results: dict[str, dict[str, list[np.ndarray]]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for c, r in results.items():
+        out[c] = {}
+        for m, v in r.items():
+            e = np.concatenate(v) if v else np.array([])
+            out[c][m] = {"ave": float(e.mean()), "sd": float(e.std())} if len(e) else {"ave": None, "sd": None}
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="short flights, one seed (a few minutes)")
-    ap.add_argument("--map", type=Path, default=None, help="orthophoto GeoTIFF (default: a generated one)")
+    ap.add_argument("--set", choices=["current", "hard", "both"], default="current", dest="sets",
+                    help="which flights: the paper's axes with default sensors, the hard set, or both")
+    ap.add_argument("--map", type=Path, default=None, help="orthophoto GeoTIFF of the current set "
+                                                          "(default: a generated one)")
+    ap.add_argument("--shared", type=Path, default=REPO.parent / "shared" / "data",
+                    help="the real data folder (the hard set's NAIP surveys)")
     ap.add_argument("--work", type=Path, default=None, help="default: build/table2[-quick]")
     ap.add_argument("--seeds", type=int, default=None)
-    ap.add_argument("--columns", default=",".join(COLUMNS))
-    ap.add_argument("--camera-24hz", action="store_true", help="24 Hz 640x512 camera (slow to render)")
+    ap.add_argument("--duration", type=float, default=None, help="seconds per flight (default 60, --quick 60)")
+    ap.add_argument("--columns", default=None, help="comma-separated columns of the set(s) to run")
+    ap.add_argument("--camera-24hz", action="store_true", help="24 Hz 640x512 camera (slow to render); the "
+                                                              "hard set then flies 640x512 at 20 Hz")
     a = ap.parse_args(argv)
-    duration = 60.0 if a.quick else 90.0
+    duration = a.duration or (60.0 if a.quick else 90.0)
     seeds = a.seeds or (1 if a.quick else 2)
     small_camera = not a.camera_24hz
-    cols = [c for c in a.columns.split(",") if c]
     a.work = a.work or REPO / "build" / ("table2-quick" if a.quick else "table2")
     a.work.mkdir(parents=True, exist_ok=True)
     from mapbuild.commands.build import run as build
 
-    ortho = ensure_map(a.work, a.map, 1000.0 if a.quick else 1500.0)
-    pack = build([ortho], a.work / "map.fpack", tile_preset="quick", quiet=True)
     t0 = time.perf_counter()
-    results = {}
-    for c in cols:
-        print(f"column {c} ...", flush=True)
-        results[c] = run_column(c, ortho, pack, a.work, duration, seeds, small_camera)
-    table = markdown(results)
+    texts, js = [], {}
+    wanted = set(a.columns.split(",")) if a.columns else None
+    if a.sets in ("current", "both"):
+        ortho = ensure_map(a.work, a.map, 1000.0 if a.quick else 1500.0)
+        pack = build([ortho], a.work / "map.fpack", tile_preset="quick", quiet=True)
+        results = {}
+        for c in [c for c in COLUMNS if wanted is None or c in wanted]:
+            print(f"column {c} ...", flush=True)
+            results[c] = run_column(c, ortho, pack, a.work, duration, seeds, small_camera)
+        cam = "10 Hz 320x256" if small_camera else "24 Hz 640x512"
+        texts.append(report(results, f"Table II, current set (simulated, industrial IMU with an accelerometer "
+                                     f"calibration, weights-free RootSIFT VPR; {seeds} flight(s) x "
+                                     f"{duration:.0f} s per column, {cam} camera; ATE in metres from each "
+                                     f"method's first fix)", duration))
+        js["current"] = summary(results)
+    if a.sets in ("hard", "both"):
+        TTFF.clear()
+        RTF.clear()
+        maps = ensure_hard_maps(a.work, a.shared)
+        packs: dict[Path, Path] = {}
+        results = {}
+        for c in [c for c in HARD_COLUMNS if wanted is None or c in wanted]:
+            flown, mapped = maps[c]
+            if mapped not in packs:
+                packs[mapped] = build([mapped], a.work / f"{mapped.stem}.fpack", tile_preset="quick", quiet=True)
+            print(f"hard column {c} ...", flush=True)
+            results[c] = run_column(c, flown, packs[mapped], a.work, duration, seeds, small_camera, hard=True)
+        cam = "20 Hz 320x256" if small_camera else "20 Hz 640x512"
+        texts.append(report(results, f"Table II, hard set (consumer IMU without calibration, {cam} camera with "
+                                     f"radial distortion on a tilted mount, 6-10 m/s wind, 70-95 m; packs from "
+                                     f"maps with 15 % holes; weights-free RootSIFT VPR; {seeds} flight(s) x "
+                                     f"{duration:.0f} s per column; ATE in metres from each method's first fix)",
+                            duration))
+        js["hard"] = summary(results)
     print()
-    cam = "10 Hz 320x256" if small_camera else "24 Hz 640x512"
-    print(f"Table II (simulated, weights-free RootSIFT VPR; {seeds} flight(s) x {duration:.0f} s per column, "
-          f"{cam} camera; ATE in metres from each method's first fix)")
-    print()
-    print(table)
-    print()
-    print("Mean ATE over the columns: " + "; ".join(
-        f"{label} {np.mean([np.concatenate(results[c][m]).mean() for c in results if results[c][m]]):.2f} m"
-        for label, m in METHODS))
-    print("Time to first fix [s], mean (max) over the flights: " + "; ".join(
-        f"{label} {np.nanmean(TTFF[m]):.1f} ({np.nanmax(TTFF[m]):.1f})" for label, m in METHODS if TTFF.get(m)))
-    print(f"Real-time factor of the full runs (VPR inline, on this machine): mean {np.mean(RTF):.2f}, "
-          f"min {np.min(RTF):.2f}")
-    summary = {c: {m: {"ave": float(np.concatenate(v).mean()), "sd": float(np.concatenate(v).std())}
-                   for m, v in r.items() if v} for c, r in results.items()}
-    (a.work / "table2.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print("\n\n".join(texts))
+    (a.work / "table2.json").write_text(json.dumps(js, indent=2) + "\n")
     print(f"\n({time.perf_counter() - t0:.0f} s; results in {a.work / 'table2.json'})")
     return 0
 

@@ -19,7 +19,7 @@ from mapbuild.simulate.config import CameraConf
 from mapbuild.simulate.render import GroundMap, Pose, Renderer
 from mapbuild.simulate.sensors import simulate_imu
 from mapbuild.simulate.simulator import camera_from_conf
-from mapbuild.simulate.testmaps import make_test_map, write_geotiff
+from mapbuild.simulate.testmaps import holed_copy, make_test_map, rescaled_copy, write_geotiff
 from runtime.flight import Flight
 from runtime.frames import R_body_cam_nadir
 
@@ -221,3 +221,31 @@ def test_rendered_lines_curve_as_the_distortion_says(tmp_path: Path, k1: float, 
         assert abs(bow) < 0.2
     else:
         assert bow < -1.0  # barrel: the ends of a line right of the centre bend in (to smaller u)
+
+
+def test_real_survey_rescaled_and_holed_for_flights(shared_data: Path, tmp_path: Path) -> None:
+    """NAIP (5 m/px) as a 1 m/px map about the same centre, with holes for a pack; a flight over it."""
+    import rasterio
+
+    src = shared_data / "naip_multitemporal" / "m_4709963_se_14_1_20180716.tif"
+    dst = rescaled_copy(src, tmp_path / "naip_x0.2.tif", 0.2)
+    with rasterio.open(src) as a, rasterio.open(dst) as b:
+        assert b.res == pytest.approx((a.res[0] * 0.2, a.res[1] * 0.2))
+        ca, cb = a.transform @ (a.width / 2, a.height / 2), b.transform @ (b.width / 2, b.height / 2)
+        assert cb == pytest.approx(ca) and b.crs == a.crs
+        assert np.array_equal(a.read([1, 2, 3]), b.read([1, 2, 3])) and (b.dataset_mask() > 0).all()
+    holed = holed_copy(dst, tmp_path / "holes.tif", fraction=0.15, blob_m=60.0, seed=1)
+    with rasterio.open(holed) as h:
+        valid = h.dataset_mask() > 0
+    assert 0.80 < valid.mean() < 0.90
+    # Holes are blobs, not speckle: most invalid pixels have invalid neighbours all round.
+    inv = ~valid
+    inner = inv[1:-1, 1:-1] & inv[:-2, 1:-1] & inv[2:, 1:-1] & inv[1:-1, :-2] & inv[1:-1, 2:]
+    assert inner.sum() > 0.9 * inv.sum()
+    out = tmp_path / "f"
+    _simulate(["--ortho", str(dst), "--out", str(out), "--duration", "1", "--width", "48", "--height", "40",
+               "--altitude", "95", "--margin", "240", "--seed", "3"])
+    fl = Flight.open(out)
+    assert fl.metadata["map"]["gsd_m"] == pytest.approx(1.0)
+    img = fl.image(0)
+    assert len(fl) == 25 and img.mean() > 20 and img.std() > 5  # real texture, not no-data

@@ -58,8 +58,8 @@ def simulate(
                              "its sensor.yaml as radial-tangential).")] = (-0.06, 0.008),
     mount_pitch: Annotated[float, typer.Option("--mount-pitch", help="Camera mount tilt forward (deg) about "
                                                                      "body y; 0 = nadir.")] = 0.0,
-    mount_roll: Annotated[float, typer.Option("--mount-roll", help="Camera mount tilt to the right (deg) "
-                                                                   "about body x.")] = 0.0,
+    mount_roll: Annotated[float, typer.Option("--mount-roll", help="Camera mount rotated about body x (deg, "
+                                                                   "right-hand: positive looks left).")] = 0.0,
     mount_yaw: Annotated[float, typer.Option("--mount-yaw", help="Camera turned about its optical axis (deg): "
                                                                  "0 = image-up is body-forward.")] = 0.0,
     imu_grade: Annotated[ImuGrade, typer.Option(

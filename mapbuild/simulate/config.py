@@ -113,9 +113,9 @@ class CameraConf:
     rate_hz: float = 24.0
     distortion: tuple[float, float, float, float] = (-0.06, 0.008, 0.0, 0.0)  # k1, k2, p1, p2 (radial-tangential)
     # Mounting (written as the camera's T_BS): at zero the camera looks straight down with image-up =
-    # body-forward (x); the tilts rotate it about body y (pitch, positive forward) and body x (roll,
-    # positive to the right); yaw turns the image about the optical axis (positive: image-up turns
-    # from body-forward towards body-right).
+    # body-forward (x); the tilts rotate it about body y (pitch, positive looks forward) and body x
+    # (roll, right-hand: positive looks left); yaw turns the image about the optical axis (positive:
+    # image-up turns from body-forward towards body-right). R_body_cam = Rx(roll) Ry(-pitch) R_nadir Rz(yaw).
     mount_pitch_deg: float = 0.0
     mount_roll_deg: float = 0.0
     mount_yaw_deg: float = 0.0

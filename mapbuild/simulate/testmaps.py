@@ -152,9 +152,9 @@ def rescaled_copy(src: str | Path, dst: str | Path, factor: float) -> Path:
         data = ds.read(bands)
         mask = ds.dataset_mask() > 0
         tf, crs, w, h = ds.transform, ds.crs, ds.width, ds.height
-    cx, cy = tf * (w / 2.0, h / 2.0)
+    cx, cy = tf @ (w / 2.0, h / 2.0)
     ntf = Affine(tf.a * factor, tf.b * factor, 0.0, tf.d * factor, tf.e * factor, 0.0)
-    ox, oy = ntf * (w / 2.0, h / 2.0)
+    ox, oy = ntf @ (w / 2.0, h / 2.0)
     ntf = Affine(ntf.a, ntf.b, cx - ox, ntf.d, ntf.e, cy - oy)
     dst = Path(dst)
     with rasterio.open(dst, "w", driver="GTiff", width=w, height=h, count=4, dtype=data.dtype, crs=crs,
