@@ -166,7 +166,7 @@ def run_column(column: str, ortho: Path, pack: Path, work: Path, duration_s: flo
 
 
 def markdown(results: dict[str, dict[str, list[np.ndarray]]]) -> str:
-    cols = [c for c in COLUMNS if c in results]
+    cols = list(results)
     head = "| Method | " + " | ".join(f"{c} Ave | {c} SD" for c in cols) + " |"
     sep = "|---|" + "---|---|" * len(cols)
     lines = [head, sep]

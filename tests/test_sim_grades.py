@@ -162,12 +162,15 @@ def test_multirotor_leans_into_the_wind(grade_map: Path) -> None:
     assert np.all(z[:, :2] @ w[:2] < 0)  # thrust leans against the wind: body z points upwind
 
 
-def _line_map(path: Path, n: int = 1600, gsd: float = 0.1) -> Path:
+LINE_N, LINE_GSD = 800, 0.2  # a 160 m map
+LINE_COL = LINE_N // 2 + int(12.0 / LINE_GSD)
+
+
+def _line_map(path: Path, n: int = LINE_N, gsd: float = LINE_GSD) -> Path:
     """A dark map with one bright straight road along grid north, 12 m east of the centre (on a UTM central
     meridian, so grid north is true north)."""
     img = np.full((n, n, 3), 30, np.uint8)
-    c = n // 2 + int(12.0 / gsd)
-    img[:, c - 3: c + 4] = 230
+    img[:, LINE_COL - 3: LINE_COL + 4] = 230
     return write_geotiff(path, img, gsd, lat=46.5, lon=9.0)
 
 
@@ -199,7 +202,7 @@ def test_rendered_lines_curve_as_the_distortion_says(tmp_path: Path, k1: float, 
     assert len(rows) > 200
 
     # Camera x = east, camera y = south (image-up = body-forward = north).
-    p0, p1 = gmap.px_to_enu(np.array([[920.0, 0.0], [920.0, 1599.0]]))
+    p0, p1 = gmap.px_to_enu(np.array([[LINE_COL, 0.0], [LINE_COL, LINE_N - 1.0]]))
 
     def image_of(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         g = p0 + s[:, None] * (p1 - p0)
