@@ -148,6 +148,13 @@ def test_mount_and_distortion_written_as_given(grade_map: Path, tmp_path: Path) 
     assert meta["conditions"]["wind_mps"] == 8.0 and np.linalg.norm(meta["wind"]["mean_enu_mps"]) == pytest.approx(8.0)
 
 
+@pytest.mark.parametrize("option,value", [("--wind", "35"), ("--rate", "0"), ("--imu-grade", "navigation")])
+def test_bad_sensor_options_name_the_option(grade_map: Path, tmp_path: Path, option: str, value: str) -> None:
+    res = CliRunner().invoke(app, ["simulate", "--ortho", str(grade_map), "--out", str(tmp_path / "x"),
+                                   "--no-images", "--duration", "1", option, value])
+    assert res.exit_code == 2 and option in res.output and not (tmp_path / "x").exists()
+
+
 def test_multirotor_leans_into_the_wind(grade_map: Path) -> None:
     """Hovering in a steady wind, the thrust (body z) tilts upwind by atan(drag * wind / g)."""
     conf = load_conf({"trajectory": {"duration_s": 8.0, "start_hover_s": 6.0, "pattern": "random"},

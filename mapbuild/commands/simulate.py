@@ -93,6 +93,8 @@ def simulate(
     if not 0.0 <= wind <= 20.0 or not 0.0 <= gust <= 10.0:
         raise ConfigError("--wind" if not 0.0 <= wind <= 20.0 else "--gust", "outside 0..20 m/s (gust 0..10)",
                           hint="a small multirotor cannot hold its route in stronger wind")
+    if not 1.0 <= rate <= 240.0:
+        raise ConfigError("--rate", f"{rate} Hz is outside 1..240 Hz", hint="real drone cameras record 10-30 Hz")
     if camera is not None and not camera.is_file():
         raise ConfigError("--camera", f"{camera} not found", hint="pass a EuRoC camera sensor.yaml")
     conf = SimConf(
