@@ -150,8 +150,11 @@ def run_column(column: str, ortho: Path, pack: Path, work: Path, duration_s: flo
         t0 = time.perf_counter()
         doc = run_pipeline(build_conf(Baseline.FULL, sync_vpr=True), RunInputs(pack, fl, full_out))
         RTF.append(float(doc["real_time_factor"]))
+        counts = doc.get("counts", {})
         print(f"  {column} seed {seed}: full run {time.perf_counter() - t0:.0f} s wall "
-              f"(real-time factor {doc['real_time_factor']:.2f} with inline VPR)", flush=True)
+              f"(real-time factor {doc['real_time_factor']:.2f} with inline VPR); first fix "
+              f"{doc.get('first_fix_s')} s, VIO resets {counts.get('vio_resets', 0)}, "
+              f"lost {counts.get('lost_events', 0)}, notes {doc.get('notes') or 'none'}", flush=True)
         for _, m in METHODS:
             out = full_out if m == "full+reg" else full_out.parent / m
             if m != "full+reg":
