@@ -59,6 +59,7 @@ def test_flight_is_complete_and_reproducible_from_its_yaml(small_map: Path, tmp_
     gt = fl.groundtruth
     assert gt is not None and len(gt) == 201
     # gnss0 is the ground-truth position in WGS84.
+    assert gt.origin is not None
     lat, lon, alt = gt.origin.to_geodetic(gt.p_enu[:1])
     assert fl.gnss.latitude[0] == pytest.approx(lat[0], abs=1e-9) and fl.gnss.altitude[0] == pytest.approx(alt[0])
     meta = fl.metadata
@@ -235,10 +236,10 @@ def test_sensor_noise_is_in_every_channel_and_grows_when_dim(tmp_path: Path) -> 
 
 
 def test_camera_time_offset_shows_the_later_scene(small_map: Path, tmp_path: Path) -> None:
-    base = {"camera": {"width": 40, "height": 32, "noise": False}, "seed": 1,
-            "trajectory": {"duration_s": 1.0, "pattern": "eight"}}
+    camera: dict[str, object] = {"width": 40, "height": 32, "noise": False}
+    base = {"camera": camera, "seed": 1, "trajectory": {"duration_s": 1.0, "pattern": "eight"}}
     a = Flight.open(run(base, small_map, tmp_path / "a"))
-    b = Flight.open(run({**base, "camera": {**base["camera"], "time_offset_ms": 125.0}}, small_map, tmp_path / "b"))
+    b = Flight.open(run({**base, "camera": {**camera, "time_offset_ms": 125.0}}, small_map, tmp_path / "b"))
     # 125 ms = 3 frames at 24 Hz: frame k of the delayed camera shows what frame k+3 shows without delay.
     assert len(b) == len(a) - 3
     assert np.array_equal(b.image(2), a.image(5)) and not np.array_equal(b.image(2), a.image(2))
