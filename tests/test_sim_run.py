@@ -59,6 +59,7 @@ def test_flight_is_complete_and_reproducible_from_its_yaml(small_map: Path, tmp_
     gt = fl.groundtruth
     assert gt is not None and len(gt) == 201
     # gnss0 is the ground-truth position in WGS84.
+    assert gt.origin is not None
     lat, lon, alt = gt.origin.to_geodetic(gt.p_enu[:1])
     assert fl.gnss.latitude[0] == pytest.approx(lat[0], abs=1e-9) and fl.gnss.altitude[0] == pytest.approx(alt[0])
     meta = fl.metadata
@@ -122,6 +123,9 @@ def test_conditions_move_the_image_the_documented_way(small_map: Path) -> None:
     warm = _frame(gmap, light=Light.LOW_SUN)
     assert (warm[..., 0] - warm[..., 2]).mean() > (base[..., 0] - base[..., 2]).mean() + 0.03
     assert np.array_equal(_frame(gmap, season=Season.DRY, strength=0.0), base)
+    dusk = _frame(gmap, light=Light.DUSK)  # darker, flatter and bluer than noon
+    assert dusk.mean() < base.mean() - 0.05 and dusk.std() < 0.8 * base.std()
+    assert (dusk[..., 2] - dusk[..., 0]).mean() > (base[..., 2] - base[..., 0]).mean() + 0.01
 
 
 def test_cli_simulate(small_map: Path, tmp_path: Path) -> None:
@@ -138,7 +142,9 @@ def test_cli_simulate(small_map: Path, tmp_path: Path) -> None:
     meta = yaml.safe_load((out / "flight.yaml").read_text())
     assert meta["conditions"] == {"season": "autumn", "light": "low-sun", "weather": "haze", "style": "camera",
                                   "strength": 1.0, "altitude_m": 40.0, "climb_to_m": 45.0, "pattern": "lawnmower",
-                                  "loops": 1, "speed_mps": 8.0, "heading": "track"}
+                                  "loops": 1, "speed_mps": 8.0, "heading": "track", "imu_grade": "industrial",
+                                  "accel_calibration": True, "camera_rate_hz": 24.0,
+                                  "distortion": [-0.06, 0.008, 0.0, 0.0], "wind_mps": 3.0}
     assert fl.gnss_cam is not None
     speed = np.linalg.norm(np.diff(fl.groundtruth.p_enu[:, :2], axis=0), axis=1) * 200  # type: ignore[union-attr]
     assert np.median(speed) == pytest.approx(8.0, rel=0.1)
@@ -230,10 +236,10 @@ def test_sensor_noise_is_in_every_channel_and_grows_when_dim(tmp_path: Path) -> 
 
 
 def test_camera_time_offset_shows_the_later_scene(small_map: Path, tmp_path: Path) -> None:
-    base = {"camera": {"width": 40, "height": 32, "noise": False}, "seed": 1,
-            "trajectory": {"duration_s": 1.0, "pattern": "eight"}}
+    camera: dict[str, object] = {"width": 40, "height": 32, "noise": False}
+    base = {"camera": camera, "seed": 1, "trajectory": {"duration_s": 1.0, "pattern": "eight"}}
     a = Flight.open(run(base, small_map, tmp_path / "a"))
-    b = Flight.open(run({**base, "camera": {**base["camera"], "time_offset_ms": 125.0}}, small_map, tmp_path / "b"))
+    b = Flight.open(run({**base, "camera": {**camera, "time_offset_ms": 125.0}}, small_map, tmp_path / "b"))
     # 125 ms = 3 frames at 24 Hz: frame k of the delayed camera shows what frame k+3 shows without delay.
     assert len(b) == len(a) - 3
     assert np.array_equal(b.image(2), a.image(5)) and not np.array_equal(b.image(2), a.image(2))
