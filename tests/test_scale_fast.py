@@ -121,8 +121,8 @@ print(json.dumps({"retained": tuned, "activation": block(16 << 20), "huge": bloc
 def test_tuned_process_keeps_freed_activation_memory_mapped() -> None:
     """The paper's ViT-S/8 frame frees and reallocates activations of several MB every op. Without
     ``retain_freed_memory`` glibc maps such blocks fresh from the kernel (zero-filled pages, a fault each) and
-    returns them on free; with it (``tune_process``, which the entry points call) blocks up to 32 MB come from the heap and
-    the heap is not trimmed, so the next frame reuses the same pages. Asserted on the allocator's own
+    returns them on free; with it (``tune_process``, which the entry points call) blocks up to 32 MB come from
+    the heap and the heap is not trimmed, so the next frame reuses the same pages. Asserted on the allocator's own
     accounting (mallinfo2), not on page-fault counts, which depend on the kernel and glibc build."""
     import json
     import platform
