@@ -29,6 +29,9 @@ from typer.testing import CliRunner
 import runtime.localize.pipeline as pl
 from runtime.cli import app
 from runtime.localize.fusion import Baseline, Fusion
+from runtime.localize.recorders import OdometryLog
+from runtime.localize.sensors import Nearest
+from runtime.localize.worker import Durations
 from runtime.output import read_trajectory
 from runtime.sources import SourceSpec, Stream, mavlink_link, open_source
 from runtime.types import FixStatus, VioStatus
@@ -135,7 +138,7 @@ def test_nearest_sample_as_the_index_based_lookup() -> None:
         ts = sorted({int(x) for x in rng.integers(0, 4_000_000_000, rng.integers(0, 12))})
         vs = rng.normal(size=len(ts)).tolist()
         t = int(rng.integers(0, 4_000_000_000))
-        nb = pl._Nearest(True, True)
+        nb = Nearest(True, True)
         decided = None
         # the rest of the stream: these samples, and a clock that moves on to 6 s after them
         events = sorted([(x, v) for x, v in zip(ts, vs, strict=True)] + [(int(c), None) for c in
@@ -147,7 +150,7 @@ def test_nearest_sample_as_the_index_based_lookup() -> None:
                 decided = nb.value(t)
                 break
         assert decided == old_nearest(ts, vs, t)
-    assert pl._Nearest(False, True).resolved(5, 0) and pl._Nearest(True, False).resolved(5, 0)
+    assert Nearest(False, True).resolved(5, 0) and Nearest(True, False).resolved(5, 0)
 
 
 # --- 2. a ROS 2 bag streamed: the same run, nothing converted -----------------------------------------------------
@@ -436,7 +439,7 @@ def test_live_options_errors(world: dict[str, Path], tmp_path: Path) -> None:
 
 # --- 5. bounded bookkeeping ------------------------------------------------------------------------------------
 def test_odometry_log_streams_chunks_into_the_npz(tmp_path: Path) -> None:
-    log = pl._OdometryLog(tmp_path, chunk=3)
+    log = OdometryLog(tmp_path, chunk=3)
     rng = np.random.default_rng(0)
     T = rng.normal(size=(10, 4, 4))
     st = [list(VioStatus)[i % 4] for i in range(10)]
@@ -453,7 +456,7 @@ def test_odometry_log_streams_chunks_into_the_npz(tmp_path: Path) -> None:
 def test_latency_histogram_percentiles() -> None:
     rng = np.random.default_rng(1)
     v = rng.lognormal(-4.0, 1.0, 20000)
-    s = pl._Stat()
+    s = Durations()
     for x in v:
         s.add(float(x))
     summ = s.summary()
@@ -466,7 +469,7 @@ def test_latency_histogram_percentiles() -> None:
 
 def test_odometry_log_disk_full_leaves_no_partial_files(tmp_path: Path) -> None:
     """A failed side write abandons odometry.npz (counted) and leaves no partial files."""
-    log = pl._OdometryLog(tmp_path, chunk=1)
+    log = OdometryLog(tmp_path, chunk=1)
 
     class Full:
         def write(self, b: bytes) -> int:

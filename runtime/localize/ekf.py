@@ -23,7 +23,7 @@ Correctors (all position observations ``z = x + v``, ``v ~ N(0, R)``, standard K
 - *anchored* (long-term memory): the VIO position mapped by the current alignment; ``R`` from the
   alignment covariance (:meth:`runtime.localize.alignment.Alignment.cov_at`);
 - *instant*: the latest filtered VPR observation; ``R`` from the DBSCAN cluster spread and tile size;
-- *registration*: a sub-tile registration fix (issue 7) with its own covariance.
+- *registration*: a sub-tile registration fix with its own covariance.
 
 Time without visual tracking (the VIO on the IMU alone, re-initialising, or no camera frames): the
 odometry error then grows with time, not with the distance flown, so the fusion adds the variance of

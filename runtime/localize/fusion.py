@@ -434,7 +434,7 @@ class Fusion:
         """Fuse the VPR candidates of the keyframe captured at ``t_capture_ns`` (odom position given).
 
         ``registered`` (FULL only): a sub-tile registration fix ``(en, cov)`` of the same keyframe against
-        the kept cluster's tiles (issue 7). It replaces the tile-level observation in the alignment window
+        the kept cluster's tiles. It replaces the tile-level observation in the alignment window
         (refined position) and corrects the EKF as the third corrector, instead of the instant one.
         """
         self.counts.retrievals += 1

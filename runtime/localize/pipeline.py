@@ -55,7 +55,6 @@ from runtime.localize.recorders import (
     finish_report,
     start_report,
 )
-from runtime.localize.sensors import Nearest
 from runtime.localize.vio_ip import initial_pose_from_truth, truth_flight
 from runtime.localize.worker import QueryWorker
 from runtime.output import TrajectoryRow, TrajectoryWriter, read_retrievals, write_run_json
@@ -67,11 +66,6 @@ VERSION = 1
 __all__ = ["TRUTH_DIR", "VERSION", "Baseline", "KeyframeConf", "Odometry", "PipelineConf", "QueryJob", "QueryResult",
            "RecordedOdometry", "RunConf", "RunInputs", "VioOdometry", "can_register", "make_odometry", "make_query",
            "registration_yaw_map_odom", "run", "search_prior"]
-
-# the names the sensor-stream tests of the runtime use for these (their public homes are the modules named)
-_Nearest = Nearest
-_OdometryLog = OdometryLog
-_initial_pose_from_truth = initial_pose_from_truth
 
 
 @dataclass(frozen=True)

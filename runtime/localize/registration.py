@@ -13,7 +13,7 @@ Methods (chosen by measurement, ``bench/registration.py``):
 - ``PHASE``: phase correlation of gradient-magnitude images (``cv2.phaseCorrelate``) over a small set of
   rotations; translation only, scale assumed right.
 
-Observation model (FoundLoc EKF, issue 7 "third corrector"): ``z = p_en + v``, ``v ~ N(0, R)``, with ``R``
+Observation model (FoundLoc EKF, the registration corrector): ``z = p_en + v``, ``v ~ N(0, R)``, with ``R``
 from the least-squares covariance of the similarity fitted to the inliers, ``s^2 (J^T J)^-1`` propagated to
 the nadir point, plus a floor for model errors the residuals cannot see (terrain relief, tilt, map
 registration). A fix is rejected with a :class:`Reject` reason when it is not trustworthy.
