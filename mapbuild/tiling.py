@@ -14,10 +14,14 @@ tile (GDAL's ``OVERVIEW_LEVEL``), with a kernel resampler that GDAL widens when 
 default), which is what anti-aliases. GDAL's block cache is capped so memory does not grow with the map.
 
 Mosaics: sources are read in the order given; where several cover a pixel the first valid one wins (as
-``rasterio.merge``'s default). Validity comes from the source's alpha band or no-data value; area outside
-every source is invalid. 8-bit sources are copied as they are; other types are stretched linearly to
-8 bits between the 0.5 and 99.5 percentiles of a decimated read (one range for all three bands, so colours
-keep their balance), which is recorded in the stage summary.
+``rasterio.merge``'s default). Validity comes from the source's alpha band, no-data value or mask band; area
+outside every source is invalid. Which bands are colour and which is alpha is read from the GeoTIFF's colour
+interpretation and GDAL's mask flags (:func:`band_roles`): a fourth band is alpha only when the file says so,
+so a 4-band red/green/blue/near-infrared file (NAIP) is cut from bands 1-3 with band 4 ignored. The bands used
+are recorded per source in the manifest (``bands_used``) and shown by ``mapbuild inspect``.
+8-bit sources are copied as they are; other types are stretched linearly to 8 bits between the 0.5 and 99.5
+percentiles of a decimated read (one range for all three bands, so colours keep their balance), which is
+recorded in the stage summary.
 """
 
 from __future__ import annotations
@@ -118,6 +122,64 @@ def check_conf(conf: TileConf) -> None:
 
 
 # --- sources -------------------------------------------------------------------------------------------
+class MaskSource(str, enum.Enum):
+    """Where a source's validity comes from."""
+
+    ALPHA = "alpha"  # an alpha band (colour interpretation alpha, or GDAL's mask flags name one)
+    NODATA = "nodata"  # a no-data value: a pixel is invalid where its colour bands all hold it
+    INTERNAL = "internal"  # a per-dataset mask band (.msk / internal TIFF mask)
+    NONE = "none"  # every pixel is valid
+
+
+@dataclass(frozen=True)
+class BandRoles:
+    rgb: tuple[int, int, int]  # 1-based band indexes used as R, G, B
+    alpha: int | None
+    mask: MaskSource
+    ignored: tuple[int, ...]
+
+
+def band_roles(interps: Sequence[Any], mask_flags: Sequence[Sequence[Any]], nodata: float | None) -> BandRoles | None:
+    """Decide which bands are colour and where validity comes from, from the colour interpretation and
+    GDAL's mask flags only (never from the file's name or a band count alone).
+
+    A band is alpha only when its colour interpretation says so, or when GDAL's mask flags of the first band
+    say the dataset mask is an alpha band (``per_dataset | alpha``; then the band GDAL marks ``all_valid`` as
+    its own mask, the alpha band itself, is it). A fourth band of undefined interpretation, as in NAIP
+    (red, green, blue, near-infrared), is therefore colour-free data and ignored, not taken for alpha.
+    R, G, B come from their interpretations when all three are present, else from the first three non-alpha
+    bands (NAIP tags band 1 "gray" and the rest "undefined"), else the one band is replicated (grey).
+    ``None`` when no band is left for colour."""
+    from rasterio.enums import ColorInterp, MaskFlags
+
+    n = len(interps)
+    alpha = next((i + 1 for i, ci in enumerate(interps) if ci == ColorInterp.alpha), None)
+    first = set(mask_flags[0]) if mask_flags else set()
+    if alpha is None and {MaskFlags.per_dataset, MaskFlags.alpha} <= first:
+        own = [i + 1 for i, f in enumerate(mask_flags) if MaskFlags.all_valid in f and MaskFlags.alpha not in f]
+        alpha = own[-1] if own else n
+    colour = [i + 1 for i in range(n) if i + 1 != alpha]
+    if not colour:
+        return None
+    by_interp = {ci: i + 1 for i, ci in enumerate(interps)}
+    if all(c in by_interp for c in (ColorInterp.red, ColorInterp.green, ColorInterp.blue)):
+        rgb = (by_interp[ColorInterp.red], by_interp[ColorInterp.green], by_interp[ColorInterp.blue])
+    elif len(colour) >= 3:
+        rgb = (colour[0], colour[1], colour[2])
+    else:  # grey: replicate the one colour band
+        rgb = (colour[0], colour[0], colour[0])
+    if alpha is not None:
+        mask = MaskSource.ALPHA
+    elif nodata is not None or MaskFlags.nodata in first:
+        mask = MaskSource.NODATA
+    elif MaskFlags.per_dataset in first:
+        mask = MaskSource.INTERNAL
+    else:
+        mask = MaskSource.NONE
+    ignored = tuple(b for b in range(1, n + 1) if b not in rgb and b != alpha)
+    return BandRoles(rgb=rgb, alpha=alpha, mask=mask, ignored=ignored)
+
+
 @dataclass(frozen=True)
 class SourceInfo:
     path: Path
@@ -128,10 +190,22 @@ class SourceInfo:
     dtype: str
     count: int
     rgb: tuple[int, int, int]  # 1-based band indexes used as R, G, B
-    alpha: int | None  # 1-based alpha band, if any
+    alpha: int | None  # 1-based alpha band, if any (see band_roles)
     nodata: float | None
     overviews: tuple[int, ...]
     size: int
+    mask: MaskSource = MaskSource.NONE
+    ignored: tuple[int, ...] = ()  # 1-based bands neither colour nor mask (e.g. near-infrared)
+
+    def bands_dict(self) -> dict[str, Any]:
+        """Which bands the tiler used, as recorded in the manifest and shown by ``mapbuild inspect``."""
+        return {
+            "rgb": list(self.rgb),
+            "alpha": self.alpha,
+            "mask": self.mask.value,
+            "nodata": self.nodata,
+            "ignored": list(self.ignored),
+        }
 
     @property
     def res(self) -> tuple[float, float]:
@@ -148,7 +222,6 @@ class SourceInfo:
 def inspect_source(path: Path) -> SourceInfo:
     """Open ``path`` and check it can be tiled; raises :class:`InputError` naming the file otherwise."""
     import rasterio
-    from rasterio.enums import ColorInterp
     from rasterio.errors import NotGeoreferencedWarning, RasterioIOError
 
     if not path.exists():
@@ -180,18 +253,9 @@ def inspect_source(path: Path) -> SourceInfo:
         dtype = ds.dtypes[0]
         if np.dtype(dtype).kind not in "uif":
             raise InputError(path, f"unsupported data type {dtype}")
-        interps = list(ds.colorinterp)
-        alpha = next((i + 1 for i, ci in enumerate(interps) if ci == ColorInterp.alpha), None)
-        colour = [i + 1 for i in range(ds.count) if i + 1 != alpha]
-        if not colour:
+        roles = band_roles(list(ds.colorinterp), [list(f) for f in ds.mask_flag_enums], ds.nodata)
+        if roles is None:
             raise InputError(path, "has no colour band")
-        by_interp = {ci: i + 1 for i, ci in enumerate(interps)}
-        if all(c in by_interp for c in (ColorInterp.red, ColorInterp.green, ColorInterp.blue)):
-            rgb = (by_interp[ColorInterp.red], by_interp[ColorInterp.green], by_interp[ColorInterp.blue])
-        elif len(colour) >= 3:
-            rgb = (colour[0], colour[1], colour[2])
-        else:  # grey: replicate the one colour band
-            rgb = (colour[0], colour[0], colour[0])
         try:
             crs = CRS.from_wkt(ds.crs.to_wkt())
         except Exception:
@@ -204,9 +268,11 @@ def inspect_source(path: Path) -> SourceInfo:
             transform=(t.a, t.b, t.c, t.d, t.e, t.f),
             dtype=dtype,
             count=ds.count,
-            rgb=rgb,
-            alpha=alpha,
+            rgb=roles.rgb,
+            alpha=roles.alpha,
             nodata=None if ds.nodata is None else float(ds.nodata),
+            mask=roles.mask,
+            ignored=roles.ignored,
             overviews=tuple(ds.overviews(1)),
             size=path.stat().st_size,
         )
@@ -404,8 +470,11 @@ class MosaicReader:
         elif src.info.nodata is None and MaskFlags.all_valid in ds.mask_flag_enums[src.info.rgb[0] - 1]:
             ok[i0:i1, j0:j1] = True
         else:
-            mask = ds.read_masks(src.info.rgb[0], window=win, out_shape=shape, resampling=Resampling.nearest)
-            ok[i0:i1, j0:j1] = mask > 0
+            # A no-data value is per band: a pixel is no-data where every colour band holds it, so a
+            # genuinely black red channel (water, shadow) does not punch holes in the map.
+            for b in dict.fromkeys(src.info.rgb):
+                mask = ds.read_masks(b, window=win, out_shape=shape, resampling=Resampling.nearest)
+                ok[i0:i1, j0:j1] |= mask > 0
         return bands[:3], ok
 
     def close(self) -> None:
@@ -522,109 +591,27 @@ def run(
         raise ConfigError("ORTHO", "give at least one GeoTIFF")
     out = Path(out)
     state = _check_out(out, overwrite)
-    infos = [inspect_source(Path(p)) for p in sources]
-    crs = choose_crs(infos)
-    per_src = [bounds_in(crs, s) for s in infos]
-    bounds = (
-        min(b[0] for b in per_src),
-        min(b[1] for b in per_src),
-        max(b[2] for b in per_src),
-        max(b[3] for b in per_src),
-    )
-    w_m, h_m = bounds[2] - bounds[0], bounds[3] - bounds[1]
-    if w_m < conf.footprint_m or h_m < conf.footprint_m:
-        raise InputError(
-            infos[0].path,
-            f"the map covers {w_m:.1f} m x {h_m:.1f} m, smaller than one {conf.footprint_m:g} m tile",
-            hint="use a smaller --footprint or a larger map",
-        )
-    grid = plan_grid(bounds, conf)
-    sha = [hashing.sha256_file(s.path) for s in infos]
-    conf_dict = to_dict(conf)
-    build_key = hashing.json_hash(
-        {"schema": fmt.SCHEMA_VERSION, "sources": sha, "conf": content_conf(conf_dict), "crs": crs.to_wkt()}
-    )
+    plan = _plan(conf, sources)
     if state == "existing":
-        old = read_manifest(out)
-        same = (
-            old.get("complete") is True
-            and [s.get("sha256") for s in old.get("sources", [])] == sha
-            and content_conf((old.get("stages", {}).get(fmt.TILE_STAGE) or {}).get("config") or {})
-            == content_conf(conf_dict)
-        )
-        if same and not overwrite:
-            say(f"{out}: already built from these inputs with these settings; skipping (use --overwrite to redo)")
-            return TileResult(out, int(old["n_tiles"]), grid.n_rows * grid.n_cols, 0, 0, False, True, 0.0)
-        if not overwrite:
-            raise OutputError(
-                out,
-                "already holds a pack built from other inputs or settings",
-                hint="rerun with --overwrite to replace it",
-            )
-    lonlat_b = transformer(crs, WGS84).transform_bounds(*bounds, densify_pts=21)
-    base = {
-        "sources": [
-            {
-                "name": s.path.name,
-                "path": str(s.path.resolve()),
-                "size": s.size,
-                "sha256": h,
-                "crs_wkt": s.crs.to_wkt(),
-                "width": s.width,
-                "height": s.height,
-                "res": list(s.res),
-                "dtype": s.dtype,
-                "bands": s.count,
-            }
-            for s, h in zip(infos, sha, strict=True)
-        ],
-        "crs": {"epsg": crs.to_epsg(), "wkt": crs.to_wkt(), "name": crs.name},
-        "grid": grid.to_dict(),
-        "bounds": {"pack_crs": list(bounds), "wgs84": [float(v) for v in lonlat_b]},
-    }
+        done = _existing(out, plan, overwrite, say)
+        if done is not None:
+            return done
     import rasterio
 
     builder: PackBuilder | None = None
-    reader = MosaicReader(infos, crs, conf.resampling)
+    reader = MosaicReader(plan.infos, plan.crs, conf.resampling)
     try:
         with rasterio.Env(GDAL_CACHEMAX=int(conf.gdal_cache_mb), GDAL_NUM_THREADS="1"):
             builder, resumed = PackBuilder.start(
-                out, base, build_key=build_key, tile_px=conf.tile_px, thumb_px=_thumb_px(conf)
+                out, _manifest_base(plan), build_key=plan.build_key, tile_px=conf.tile_px, thumb_px=_thumb_px(conf)
             )
             if resumed:
                 say(f"resuming the unfinished build in {builder.path} ({builder.n_done} tiles done)")
-            if not builder.has_preview():
-                img, transform = _preview(reader, bounds, grid, conf)
-                builder.set_preview(img, transform)
-            summary = (cut or _cut_tiles)(builder, reader, grid, conf, infos, crs, say, on_batch)
-            if summary["n_tiles"] == 0:
-                partial = builder.path
-                builder.close()
-                shutil.rmtree(partial, ignore_errors=True)
-                raise ConfigError(
-                    "--min-valid",
-                    f"no tile of {', '.join(str(s.path) for s in infos)} has {conf.min_valid:.0%} valid pixels "
-                    f"(best {summary['best_valid']:.0%})",
-                    hint="lower --min-valid or use a smaller --footprint",
-                )
-            summary["scaling"] = [
-                {"source": s.info.path.name, "lo": s.scaling.lo, "hi": s.scaling.hi, "identity": s.scaling.identity}
-                for s in reader.sources
-            ]
-            summary["seconds"] = round(time.perf_counter() - t0, 3)
-            path = builder.finish(conf_dict, summary, overwrite=overwrite)
+            path, summary = _build(builder, reader, plan, cut or _cut_tiles, say, on_batch, overwrite, t0)
     except OSError as exc:
         if builder is not None:
             builder.close()
-        err = output_error_from_oserror(out, exc)
-        partial = fmt.partial_path(out)
-        if partial.exists():
-            raise OutputError(
-                out,
-                f"{err.message.split(': ', 1)[-1]}; the unfinished build is kept in {partial} and resumes on rerun",
-                hint=err.hint,
-            ) from None
-        raise err from None
+        raise _output_error(out, exc) from None
     except BaseException:
         if builder is not None:
             builder.close()
@@ -646,6 +633,139 @@ def run(
         False,
         time.perf_counter() - t0,
     )
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """Everything decided before any pixel is read: sources, pack CRS, extent, grid and build identity."""
+
+    conf: TileConf
+    infos: list[SourceInfo]
+    crs: CRS
+    bounds: tuple[float, float, float, float]
+    grid: GridParams
+    sha: list[str]
+    conf_dict: dict[str, Any]
+    build_key: str
+
+
+def _plan(conf: TileConf, sources: Sequence[Path]) -> _Plan:
+    infos = [inspect_source(Path(p)) for p in sources]
+    crs = choose_crs(infos)
+    per_src = [bounds_in(crs, s) for s in infos]
+    bounds = (
+        min(b[0] for b in per_src),
+        min(b[1] for b in per_src),
+        max(b[2] for b in per_src),
+        max(b[3] for b in per_src),
+    )
+    w_m, h_m = bounds[2] - bounds[0], bounds[3] - bounds[1]
+    if w_m < conf.footprint_m or h_m < conf.footprint_m:
+        raise InputError(
+            infos[0].path,
+            f"the map covers {w_m:.1f} m x {h_m:.1f} m, smaller than one {conf.footprint_m:g} m tile",
+            hint="use a smaller --footprint or a larger map",
+        )
+    sha = [hashing.sha256_file(s.path) for s in infos]
+    conf_dict = to_dict(conf)
+    build_key = hashing.json_hash(
+        {"schema": fmt.SCHEMA_VERSION, "sources": sha, "conf": content_conf(conf_dict), "crs": crs.to_wkt()}
+    )
+    return _Plan(conf, infos, crs, bounds, plan_grid(bounds, conf), sha, conf_dict, build_key)
+
+
+def _existing(out: Path, plan: _Plan, overwrite: bool, say: Callable[[str], None]) -> TileResult | None:
+    """The result for a pack already at ``out``: up to date (skip), or ``None`` to rebuild with ``overwrite``."""
+    old = read_manifest(out)
+    same = (
+        old.get("complete") is True
+        and [s.get("sha256") for s in old.get("sources", [])] == plan.sha
+        and content_conf((old.get("stages", {}).get(fmt.TILE_STAGE) or {}).get("config") or {})
+        == content_conf(plan.conf_dict)
+    )
+    if same and not overwrite:
+        say(f"{out}: already built from these inputs with these settings; skipping (use --overwrite to redo)")
+        n_cand = plan.grid.n_rows * plan.grid.n_cols
+        return TileResult(out, int(old["n_tiles"]), n_cand, 0, 0, False, True, 0.0)
+    if not overwrite:
+        raise OutputError(
+            out,
+            "already holds a pack built from other inputs or settings",
+            hint="rerun with --overwrite to replace it",
+        )
+    return None
+
+
+def _manifest_base(plan: _Plan) -> dict[str, Any]:
+    lonlat_b = transformer(plan.crs, WGS84).transform_bounds(*plan.bounds, densify_pts=21)
+    return {
+        "sources": [
+            {
+                "name": s.path.name,
+                "path": str(s.path.resolve()),
+                "size": s.size,
+                "sha256": h,
+                "crs_wkt": s.crs.to_wkt(),
+                "width": s.width,
+                "height": s.height,
+                "res": list(s.res),
+                "dtype": s.dtype,
+                "bands": s.count,
+                "bands_used": s.bands_dict(),
+            }
+            for s, h in zip(plan.infos, plan.sha, strict=True)
+        ],
+        "crs": {"epsg": plan.crs.to_epsg(), "wkt": plan.crs.to_wkt(), "name": plan.crs.name},
+        "grid": plan.grid.to_dict(),
+        "bounds": {"pack_crs": list(plan.bounds), "wgs84": [float(v) for v in lonlat_b]},
+    }
+
+
+def _build(
+    builder: PackBuilder,
+    reader: MosaicReader,
+    plan: _Plan,
+    cut: CutTiles,
+    say: Callable[[str], None],
+    on_batch: Callable[[int], None] | None,
+    overwrite: bool,
+    t0: float,
+) -> tuple[Path, dict[str, Any]]:
+    """Preview, tiles, summary; the finished pack's path and the stage summary."""
+    conf, infos = plan.conf, plan.infos
+    if not builder.has_preview():
+        img, transform = _preview(reader, plan.bounds, plan.grid, conf)
+        builder.set_preview(img, transform)
+    summary = cut(builder, reader, plan.grid, conf, infos, plan.crs, say, on_batch)
+    if summary["n_tiles"] == 0:
+        partial = builder.path
+        builder.close()
+        shutil.rmtree(partial, ignore_errors=True)
+        raise ConfigError(
+            "--min-valid",
+            f"no tile of {', '.join(str(s.path) for s in infos)} has {conf.min_valid:.0%} valid pixels "
+            f"(best {summary['best_valid']:.0%})",
+            hint="lower --min-valid or use a smaller --footprint",
+        )
+    summary["scaling"] = [
+        {"source": s.info.path.name, "lo": s.scaling.lo, "hi": s.scaling.hi, "identity": s.scaling.identity}
+        for s in reader.sources
+    ]
+    summary["seconds"] = round(time.perf_counter() - t0, 3)
+    return builder.finish(plan.conf_dict, summary, overwrite=overwrite), summary
+
+
+def _output_error(out: Path, exc: OSError) -> OutputError:
+    """The error for an OS failure while writing; it says where an unfinished build was kept."""
+    err = output_error_from_oserror(out, exc)
+    partial = fmt.partial_path(out)
+    if partial.exists():
+        return OutputError(
+            out,
+            f"{err.message.split(': ', 1)[-1]}; the unfinished build is kept in {partial} and resumes on rerun",
+            hint=err.hint,
+        )
+    return err
 
 
 def _thumb_px(conf: TileConf) -> int:

@@ -64,7 +64,10 @@ def summary(pack: MapPack) -> dict[str, Any]:
         "bounds": {"pack_crs": list(b), "wgs84": list(pack.bounds_wgs84)},
         "map_area_km2": (b[2] - b[0]) * (b[3] - b[1]) / 1e6,
         "tiles_area_km2": covered_area_m2(pack) / 1e6,
-        "sources": [{"name": s["name"], "size": s["size"]} for s in m["sources"]],
+        "sources": [
+            {"name": s["name"], "size": s["size"], "bands": s.get("bands"), "bands_used": s.get("bands_used")}
+            for s in m["sources"]
+        ],
         "stages": {k: {"completed": v["completed"], "config": v["config"]} for k, v in m["stages"].items()},
         "arrays": {
             k: {
@@ -82,6 +85,24 @@ def summary(pack: MapPack) -> dict[str, Any]:
 
 def _mb(n: int) -> str:
     return f"{n / 1e6:.2f} MB"
+
+
+def describe_bands(count: int | None, used: dict[str, Any] | None) -> str:
+    """One line saying which source bands the tiler took as colour and where validity came from."""
+    if not used:
+        return "not recorded (pack made before the tiler recorded its bands)"
+    rgb = used["rgb"]
+    colour = f"grey from band {rgb[0]}" if len(set(rgb)) == 1 else "RGB from bands " + ",".join(map(str, rgb))
+    mask = {
+        "alpha": f"validity from alpha band {used.get('alpha')}",
+        "nodata": f"validity from no-data value {used.get('nodata'):g}" if used.get("nodata") is not None else "",
+        "internal": "validity from the file's mask band",
+        "none": "every pixel valid (no alpha, no-data or mask)",
+    }.get(used.get("mask", ""), "") or "validity from GDAL's per-band masks"
+    ignored = used.get("ignored") or []
+    extra = f"; band{'s' if len(ignored) > 1 else ''} {','.join(map(str, ignored))} ignored" if ignored else ""
+    of = f" of {count}" if count else ""
+    return f"{colour}{of}; {mask}{extra}"
 
 
 def format_summary(s: dict[str, Any]) -> str:
@@ -103,6 +124,7 @@ def format_summary(s: dict[str, Any]) -> str:
             b["wgs84"][0], b["wgs84"][2], b["wgs84"][1], b["wgs84"][3]
         ),
         "sources   " + ", ".join(f"{x['name']} ({_mb(x['size'])})" for x in s["sources"]),
+        *(f"  bands   {x['name']}: {describe_bands(x.get('bands'), x.get('bands_used'))}" for x in s["sources"]),
         "stages",
     ]
     for name, st in s["stages"].items():
