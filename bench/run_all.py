@@ -15,7 +15,7 @@ from pathlib import Path
 
 BENCH = Path(__file__).resolve().parent
 # Order: cheap, foundational figures first; the end-to-end table last.
-ORDER = ["tiling", "simulate", "vpr", "registration", "vio", "table2"]
+ORDER = ["tiling", "simulate", "vpr", "vpr_real", "registration", "vio", "table2"]
 
 
 def main(argv: list[str] | None = None) -> int:
