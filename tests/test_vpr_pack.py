@@ -19,6 +19,7 @@ from runtime.cli import app as foundloc_app
 from runtime.errors import ExtractorMismatchError
 from runtime.features import ExtractorConf, RootSiftExtractor
 from runtime.pack import MapPack
+from runtime.vpr.conf import resolve_vpr
 from runtime.vpr.retrieval import Retriever
 
 runner = CliRunner()
@@ -67,7 +68,9 @@ def pix4d(tmp_path_factory: pytest.TempPathFactory, pix4d_ortho: Path) -> tuple[
 def test_manifest_records_extractor_identity(brighton_pack: Path) -> None:
     pack = MapPack.open(brighton_pack)
     d = pack.stages["describe"]
-    assert d["extractor"]["backend"] == "rootsift" and d["extractor"]["input_hw"] == [128, 128]
+    default = resolve_vpr(None).extractor  # built with the default preset
+    assert d["extractor"]["backend"] == "rootsift" and d["extractor"]["input_hw"] == list(default.input_hw)
+    assert d["extractor"]["stride"] == default.sift_step and d["extractor"]["sizes"] == list(default.sift_sizes)
     assert d["vocab_sha256"] == pack.stages["vocab"]["vocab_sha256"]
     assert pack.load("vpr/descriptors").shape == (pack.n_tiles, 32 * 128)
     assert pack.load("vpr/descriptors").dtype == np.float16
