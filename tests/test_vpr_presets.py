@@ -112,7 +112,8 @@ def test_dinov2_vits14_preset_builds_and_queries_a_real_pack(pix4d_ortho: Path, 
         out,
         preset="anyloc-dinov2-vits14",
         tile_overrides=tile,
-        vpr_overrides={"extractor": {"weights": str(weights)}, "vocab": {"n_clusters": 16}},
+        # fp32: oneDNN's bf16 weight packing needs AVX512-BW/VL/DQ or AVX-NE-CONVERT, which CI's CPU may lack
+        vpr_overrides={"extractor": {"weights": str(weights), "precision": "fp32"}, "vocab": {"n_clusters": 16}},
         quiet=True,
     )
     pack = MapPack.open(out)
