@@ -68,10 +68,8 @@ FC300S_FU = 3.61 / 6.17 * 1600
 ROOTSIFT_SWEEP: dict[str, tuple[str, dict[str, Any]]] = {
     "default": ("rootsift", {}),
     "rootsift-fast": ("rootsift-fast", {}),
-    "128/s8/z12/k64": ("rootsift", {"extractor": {"input_hw": (128, 128), "sift_step": 8, "sift_sizes": (12.0,)}}),
     "160/s8/z15/k64": ("rootsift", {"extractor": {"input_hw": (160, 160), "sift_step": 8, "sift_sizes": (15.0,)}}),
     "224/s8/z12/k64": ("rootsift", {"extractor": {"input_hw": (224, 224), "sift_step": 8, "sift_sizes": (12.0,)}}),
-    "224/s6/z12/k64": ("rootsift", {"extractor": {"input_hw": (224, 224), "sift_step": 6, "sift_sizes": (12.0,)}}),
     "224/s6/z21/k64": ("rootsift", {"extractor": {"input_hw": (224, 224), "sift_step": 6, "sift_sizes": (21.0,)}}),
     "224/s6/z12+21/k64": (
         "rootsift",
