@@ -8,7 +8,7 @@ NAIP (``../shared/data/naip_multitemporal``, public-domain USDA aerial imagery o
 farmland/lake scene in 2009-2020, 5 m/px) is used at ten times the FoundLoc paper's scale: tiles of 600 m
 every 400 m (120 px; the paper: 60 m every 40 m), so the recall radius is 300 m (the paper's 30 m). The
 nearest tile centre of any point is at most 283 m away, so every query has a correct tile. One pack per
-map year, built with the product's own ``mapbuild build`` (:func:`mapbuild.commands.build.run`); queries
+map year, built with the product's own ``mapbuild build`` (:func:`mapbuild.build.run`); queries
 are views of every *other* year, cut at random positions and headings off the tile grid (a 600 m square
 whose image-up is the heading, bilinear from the year's bands 1-3), retrieved with the runtime's own
 :meth:`runtime.vpr.retrieval.Retriever.query`. Modes: ``known`` (heading given, the runtime's normal case
@@ -187,7 +187,7 @@ def conf_tag(preset: str, overrides: dict[str, Any]) -> str:
 
 def build_pack(tif: Path, preset: str, overrides: dict[str, Any], work: Path, tag: str) -> Path:
     """A pack of ``tif`` built by ``mapbuild build``; the tile stage is cut once per source and copied."""
-    from mapbuild.commands import build
+    from mapbuild import build
 
     tiles = work / f"tiles-{tif.stem}.fpack"
     if not tiles.exists():
@@ -325,7 +325,7 @@ def brighton(preset: str, overrides: dict[str, Any], work: Path) -> tuple[float,
     """(R@1, R@5 within 15 m, photos) of the real photos, heading and altitude given, against the ortho."""
     import cv2
 
-    from mapbuild.commands import build
+    from mapbuild import build
     from runtime.camera import PinholeRadTan
     from runtime.pack import MapPack
     from runtime.vpr.retrieval import Retriever

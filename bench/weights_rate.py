@@ -137,7 +137,7 @@ def print_rate(rows: list[dict[str, Any]], layer: int, threads: int) -> None:
 
 
 def vit_pack(work: Path, ortho: Path, name: str, size: int, layer: int, clusters: int, precision: str) -> Path:
-    from mapbuild.commands.build import run as build
+    from mapbuild.build import run as build
 
     pack = work / f"vits14-L{layer}-value-{size}px-{clusters}c-{precision}-{ortho.stem}.fpack"
     if not pack.exists():
@@ -153,7 +153,7 @@ def vit_pack(work: Path, ortho: Path, name: str, size: int, layer: int, clusters
 
 def prepare(work: Path, size_m: float, duration_s: float, seed: int) -> tuple[Path, Path, Path]:
     """``bench/realtime.py``'s map (smaller: the ViT pack build is the slow part), rootsift pack and flight."""
-    from mapbuild.commands.build import run as build
+    from mapbuild.build import run as build
     from mapbuild.simulate import Pattern, Season
     from mapbuild.simulate import run as simulate
     from mapbuild.synthmap import SynthMapConf

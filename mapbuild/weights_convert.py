@@ -31,7 +31,14 @@ import torch
 
 from runtime.errors import ConfigError, WeightsError
 from runtime.features import weights as wreg
-from runtime.features.vit import KNOWN_ARCHS, VisionTransformer, ViTArch, infer_arch, load_state_dict
+from runtime.features.vit import (
+    KNOWN_ARCHS,
+    VisionTransformer,
+    ViTArch,
+    infer_arch,
+    load_state_dict,
+    read_tensor_file,
+)
 from runtime.features.weights import WeightsEntry, sha256_file
 
 
@@ -103,19 +110,7 @@ def read_source(path: Path) -> tuple[SourceFormat, dict[str, torch.Tensor]]:
             f"{path}: unknown checkpoint type {path.suffix!r}",
             hint="give a .safetensors, .pth, .pt, .bin or .onnx file",
         )
-    try:
-        if path.suffix == ".safetensors":
-            from safetensors.torch import load_file
-
-            obj: object = load_file(str(path), device="cpu")
-        else:
-            obj = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - any failure to parse is a bad checkpoint for the user
-        raise WeightsError(
-            f"{path}: not a tensors-only checkpoint ({type(exc).__name__}: {str(exc).splitlines()[0][:200]})",
-            hint="only plain state dicts are read (torch.load weights_only=True, or safetensors); a pickle that "
-            "also holds Python objects must be re-saved as its state dict where you trust it",
-        ) from None
+    obj = read_tensor_file(path)
     return SourceFormat.STATE_DICT, _flatten(obj, path)
 
 

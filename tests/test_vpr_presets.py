@@ -11,8 +11,8 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
+from mapbuild import build
 from mapbuild.cli import app
-from mapbuild.commands import build
 from runtime.features import Backend, ExtractorConf, Facet, RootSiftExtractor
 from runtime.features.vit import KNOWN_ARCHS, VisionTransformer
 from runtime.pack import MapPack

@@ -280,19 +280,25 @@ def read_checkpoint(path: str | Path) -> dict[str, torch.Tensor]:
     path = Path(path)
     if not path.is_file():
         raise WeightsError(f"{path}: checkpoint not found", hint="register one with `mapbuild weights add NAME PATH`")
+    return _unwrap(read_tensor_file(path), path)
+
+
+def read_tensor_file(path: Path) -> object:
+    """The object a ``.safetensors`` file or a tensors-only pickle (``torch.load(weights_only=True)``) holds;
+    a pickle that needs anything else is refused, and none of its code runs."""
     try:
         if path.suffix == ".safetensors":
             from safetensors.torch import load_file
 
-            obj: object = load_file(str(path), device="cpu")
-        else:
-            obj = torch.load(path, map_location="cpu", weights_only=True)
+            return load_file(str(path), device="cpu")
+        return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - any failure to parse is a bad checkpoint for the user
         raise WeightsError(
-            f"{path}: not a loadable checkpoint ({type(exc).__name__}: {str(exc)[:200]})",
-            hint="only tensors saved with torch.save(state_dict) or safetensors are accepted",
+            f"{path}: not a loadable checkpoint: not a tensors-only checkpoint "
+            f"({type(exc).__name__}: {str(exc).splitlines()[0][:200] if str(exc) else ''})",
+            hint="only plain state dicts are read (torch.load weights_only=True, or safetensors); a pickle that "
+            "also holds Python objects must be re-saved as its state dict where you trust it",
         ) from None
-    return _unwrap(obj, path)
 
 
 def _unwrap(obj: object, path: Path) -> dict[str, torch.Tensor]:
