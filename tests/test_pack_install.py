@@ -277,9 +277,9 @@ def test_candidate_packs_by_prior_or_all_when_kidnapped(tmp_path: Path) -> None:
         store.candidate_packs(tmp_path / "empty")
     assert store.packs_to_try(None, packs, (lat, lon)) == [packs / "alps.fpack"]
     assert store.packs_to_try(a, None) == [a]
-    with pytest.raises(ConfigError, match="--packs"):
+    with pytest.raises(ConfigError, match="pack/packs"):
         store.packs_to_try(a, packs)
-    with pytest.raises(ConfigError, match="--pack"):
+    with pytest.raises(ConfigError, match="pack: no map pack given"):
         store.packs_to_try(None, None)
 
 

@@ -64,7 +64,7 @@ Packs on the drone: :mod:`runtime.pack.store`
 >>> store.candidate_packs(packs_dir, (lat, lon))   # packs covering a rough prior, nearest first
 >>> store.candidate_packs(packs_dir, None)         # kidnapped: every installed pack, largest first
 >>> [MapPack.open(p.path) for p in ...]            # InstalledPack: path, name, pack_id, bounds_wgs84, ...
->>> store.packs_to_try(pack_opt, packs_opt, prior)  # --pack PACK / --packs DIR -> paths (cli_common.PacksOpt)
+>>> store.packs_to_try(pack, packs_dir, prior)  # one pack, or a directory of installed packs -> paths
 >>> store.install(archive_or_dir, packs_dir); store.installed_packs(packs_dir); store.remove(packs_dir, id)
 Archive format (``mapbuild export``): :mod:`runtime.pack.archive`.
 """

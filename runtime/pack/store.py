@@ -167,14 +167,14 @@ def candidate_packs(
 def packs_to_try(
     pack: Path | None, packs_dir: Path | None, prior: tuple[float, float] | None = None
 ) -> list[Path]:
-    """Resolve ``--pack PACK`` / ``--packs DIR`` into the pack paths to localize against, in order."""
+    """Resolve one pack, or a directory of packs, into the pack paths to localize against, in order."""
     if pack is not None and packs_dir is not None:
-        raise ConfigError("--packs", "give either --pack or --packs, not both")
+        raise ConfigError("pack/packs", "give either one pack or a directory of packs, not both")
     if pack is not None:
         return [Path(pack)]
     if packs_dir is not None:
         return [p.path for p in candidate_packs(packs_dir, prior)]
-    raise ConfigError("--pack", "no map pack given", hint="use --pack PACK or --packs DIR")
+    raise ConfigError("pack", "no map pack given", hint="give a pack, or a directory of installed packs")
 
 
 def find_installed(packs_dir: Path | None, key: str) -> InstalledPack:
