@@ -55,8 +55,8 @@ OPTION_OF = {
     "pipeline.max_frames": "--max-frames", "pipeline.max_duration_s": "--max-duration-s",
     "pipeline.onnx_model": "--onnx", "pipeline.keyframes.every_m": "--keyframe-every-m",
     "pipeline.keyframes.every_s": "--keyframe-every-s", "retrievals": "--retrievals", "odometry": "--odometry",
-    "pack": "--pack", "packs": "--packs", "pack/packs": "--pack/--packs", "prior": "--prior-lat/--prior-lon", "probe_s": "--probe-s",
-    "conf": "--conf",
+    "pack": "--pack", "packs": "--packs", "pack/packs": "--pack/--packs", "prior": "--prior-lat/--prior-lon",
+    "probe_s": "--probe-s", "conf": "--conf",
 }
 
 # kept for the scripts that build a pipeline configuration the way the command does
