@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 import pytest
 import yaml
+from vio_helpers import fly_flight
 
 pytestmark = pytest.mark.slow
 
@@ -51,26 +52,16 @@ def flight(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def _fly(path: Path, use_range: bool) -> tuple[Any, dict[str, float]]:
     from runtime.flight import Flight
-    from runtime.types import VioStatus
     from runtime.vio.conf import make_conf
-    from runtime.vio.metrics import drift
-    from runtime.vio.pipeline import VioEstimator, conf_for_flight, flight_acc_bias, flight_events
+    from runtime.vio.pipeline import VioEstimator, conf_for_flight, flight_acc_bias
 
     fl = Flight.open(path)
     assert flight_acc_bias(fl) is None  # nothing to lean on: the bias must come from the data
     conf = conf_for_flight(make_conf("default", {"use_range": use_range, "use_baro": True}), fl)
     assert conf.imu.acc_bias_calib is None
     vio = VioEstimator(fl.camera, conf)
-    gt = fl.groundtruth
-    assert gt is not None
-    est, truth = [], []
-    for kind, t, payload in flight_events(fl, use_range=use_range, use_baro=True):
-        e = vio.feed(kind, t, payload)
-        if e is not None and e.status in (VioStatus.TRACKING, VioStatus.DEGRADED):
-            est.append(e.T_odom_body[:3, 3])
-            truth.append(gt.p_enu[min(int(np.searchsorted(gt.t_ns, t)), len(gt.t_ns) - 1)])
-    rep = drift(np.array(est), np.array(truth))
-    return vio, {"drift_pct": rep.drift_pct, "scale_pct": rep.scale_err_pct, "n": float(len(est))}
+    rep, n = fly_flight(vio, fl, use_range=use_range)
+    return vio, {**rep, "n": float(n)}
 
 
 @pytest.mark.parametrize("use_range,max_drift_pct", [(True, 2.0), (False, 3.0)], ids=["range", "baro"])

@@ -12,8 +12,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pytest
+from vio_helpers import fly_flight
 
 pytestmark = pytest.mark.slow
 
@@ -51,11 +51,9 @@ def _fly(path: Path, monkeypatch: pytest.MonkeyPatch, backend: dict[str, Any], *
     """The flight through the VIO (barometer always fed; ``use_range``), with the capped-search ``fault`` until
     the first reset; the estimator and its drift report."""
     from runtime.flight import Flight
-    from runtime.types import VioStatus
     from runtime.vio.backend import Backend
     from runtime.vio.conf import make_conf
-    from runtime.vio.metrics import drift
-    from runtime.vio.pipeline import VioEstimator, conf_for_flight, flight_events
+    from runtime.vio.pipeline import VioEstimator, conf_for_flight
 
     if fault:
         bug = {"on": True}
@@ -74,16 +72,7 @@ def _fly(path: Path, monkeypatch: pytest.MonkeyPatch, backend: dict[str, Any], *
     fl = Flight.open(path)
     conf = conf_for_flight(make_conf("default", {"use_range": use_range, "use_baro": True, "backend": backend}), fl)
     vio = VioEstimator(fl.camera, conf)
-    gt = fl.groundtruth
-    assert gt is not None
-    est, truth = [], []
-    for kind, t, payload in flight_events(fl, use_range=use_range, use_baro=True):
-        e = vio.feed(kind, t, payload)
-        if e is not None and e.status in (VioStatus.TRACKING, VioStatus.DEGRADED):
-            est.append(e.T_odom_body[:3, 3])
-            truth.append(gt.p_enu[min(int(np.searchsorted(gt.t_ns, t)), len(gt.t_ns) - 1)])
-    rep = drift(np.array(est), np.array(truth))
-    return vio, {"drift_pct": rep.drift_pct, "scale_pct": rep.scale_err_pct}
+    return vio, fly_flight(vio, fl, use_range=use_range)[0]
 
 
 def test_without_the_check_the_capped_windows_diverge_silently(flight: Path, monkeypatch: pytest.MonkeyPatch) -> None:

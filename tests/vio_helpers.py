@@ -56,3 +56,22 @@ def flight_events(texture: np.ndarray, gsd: float, *, pattern: Pattern = Pattern
             yield "frame", tn, rend.render(T, noise_sigma=1.0, rng=rng)
 
     return traj, rend, events()
+
+
+def fly_flight(vio: object, fl: object, *, use_range: bool) -> tuple[dict[str, float], int]:
+    """Feed an opened flight's events to ``vio`` (a VioEstimator) and score its tracked poses against the
+    flight's ground truth: (drift report, number of scored frames)."""
+    from runtime.types import VioStatus
+    from runtime.vio.metrics import drift
+    from runtime.vio.pipeline import flight_events
+
+    gt = fl.groundtruth  # type: ignore[attr-defined]
+    assert gt is not None
+    est, truth = [], []
+    for kind, t, payload in flight_events(fl, use_range=use_range, use_baro=True):
+        e = vio.feed(kind, t, payload)  # type: ignore[attr-defined]
+        if e is not None and e.status in (VioStatus.TRACKING, VioStatus.DEGRADED):
+            est.append(e.T_odom_body[:3, 3])
+            truth.append(gt.p_enu[min(int(np.searchsorted(gt.t_ns, t)), len(gt.t_ns) - 1)])
+    rep = drift(np.array(est), np.array(truth))
+    return {"drift_pct": rep.drift_pct, "scale_pct": rep.scale_err_pct}, len(est)
