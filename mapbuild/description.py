@@ -56,6 +56,20 @@ def tile_vlad(
     return vlad(feats, centres, conf.vlad)
 
 
+
+def stage_config(request: Any, conf: Any, identity: dict[str, Any], vocab_stage: dict[str, Any], pca: Any,
+                 dim: int) -> dict[str, Any]:
+    """The describe stage's record in the manifest (what the pack id hashes): one definition for the
+    in-process and the distributed build, which must give the same pack."""
+    return {
+        "request": request,
+        "vpr": to_dict(conf),
+        "extractor": identity,
+        "vocab_sha256": vocab_stage["vocab_sha256"],
+        "pca_sha256": pca.hash if pca else None,
+        "dim": dim,
+    }
+
 def run(
     conf: VprConf,
     pack_path: Path,
@@ -103,14 +117,7 @@ def run(
         else:
             desc = raw
         stored = desc.astype(np.float16 if conf.float16 else np.float32)
-        config = {
-            "request": request,
-            "vpr": to_dict(conf),
-            "extractor": extractor.identity,
-            "vocab_sha256": vst["vocab_sha256"],
-            "pca_sha256": pca.hash if pca else None,
-            "dim": int(desc.shape[1]),
-        }
+        config = stage_config(request, conf, extractor.identity, vst, pca, int(desc.shape[1]))
         arrays = [DESC_ARRAY]
         with PackWriter.open(pack_path) as w:
             w.drop_stage(INDEX_STAGE)  # the index indexes these descriptors: it is stale now

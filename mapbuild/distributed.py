@@ -478,14 +478,7 @@ def describe(
             out_dim = pca.dim
         else:
             out_dim = dim
-        config = {
-            "request": request,
-            "vpr": to_dict(conf),
-            "extractor": extractor.identity,
-            "vocab_sha256": vst["vocab_sha256"],
-            "pca_sha256": pca.hash if pca else None,
-            "dim": out_dim,
-        }
+        config = description.stage_config(request, conf, extractor.identity, vst, pca, out_dim)
         w.commit_stage(
             description.STAGE,
             config,
