@@ -82,7 +82,7 @@ def test_end_to_end_kidnapped_start(world: dict[str, Path], full_run: Path) -> N
     # Tile-level VPR alone is good to about stride/2 = 20 m: the bound needs filtering, alignment and the
     # EKF working (no fix -> NaN, a wrong alignment -> hundreds of metres, no EKF -> tile-quantised jumps).
     assert ev["time_to_first_fix_s"] is not None and ev["time_to_first_fix_s"] < 45.0
-    # Sub-tile registration (issue 7) takes the fixes from tile level (stride/2 = 20 m; the tile-level replay
+    # Sub-tile registration takes the fixes from tile level (stride/2 = 20 m; the tile-level replay
     # below gets ~7 m) to metre level (measured 0.7-1.8 m mean here), so the bound is well under tile level.
     assert ev["ate"]["mean"] < 5.0 and ev["ate"]["max"] < 15.0
     assert ev["fraction_aligned"] > 0.4

@@ -1,4 +1,4 @@
-"""Sub-tile registration (issue 7) on real orthophotos, a generated map and real pack tiles."""
+"""Sub-tile registration on real orthophotos, a generated map and real pack tiles."""
 
 from __future__ import annotations
 

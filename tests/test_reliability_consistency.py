@@ -1,4 +1,4 @@
-"""Is the fused covariance honest in normal flight (issue 9)? The EKF's odometry drift model and the drift
+"""Is the fused covariance honest in normal flight? The EKF's odometry drift model and the drift
 fraction the fusion measures in flight, on synthetic streams (pure math, seconds).
 
 The odometry's error is mostly a constant scale and heading error, the same for every frame: the filter's
