@@ -31,8 +31,11 @@ from typing import Any
 
 import cv2
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
 from scipy.stats import chi2
+
+from runtime.vpr.mosaic import Reference, downsample_reference
+from runtime.vpr.mosaic import reference_from_tiles as reference_from_tiles  # re-exported: the registration API
 
 F64 = NDArray[np.float64]
 U8 = NDArray[np.uint8]
@@ -98,26 +101,6 @@ PRESETS: dict[str, dict[str, object]] = {
 
 
 @dataclass(frozen=True)
-class Reference:
-    """A north-up reference image in the map CRS: pixel (col, row) centre is at
-    ``(nw_en[0] + (col + 0.5) m, nw_en[1] - (row + 0.5) m)`` with ``m = m_per_px``."""
-
-    image: U8  # (H, W, 3) RGB
-    valid: Mask
-    nw_en: F64  # easting/northing of the outer north-west corner
-    m_per_px: float
-    anchor_en: F64  # the position offsets are reported against (the best tile's centre)
-
-    def px_to_en(self, xy: F64) -> F64:
-        xy = np.asarray(xy, float).reshape(-1, 2)
-        return np.c_[self.nw_en[0] + (xy[:, 0] + 0.5) * self.m_per_px, self.nw_en[1] - (xy[:, 1] + 0.5) * self.m_per_px]
-
-    def en_to_px(self, en: F64) -> F64:
-        en = np.asarray(en, float).reshape(-1, 2)
-        return np.c_[(en[:, 0] - self.nw_en[0]) / self.m_per_px - 0.5, (self.nw_en[1] - en[:, 1]) / self.m_per_px - 0.5]
-
-
-@dataclass(frozen=True)
 class Registration:
     """Result of :func:`register`. Positions are map-CRS easting/northing (metres)."""
 
@@ -138,52 +121,6 @@ class Registration:
     @property
     def cov_en(self) -> F64:
         return self.cov[:2, :2]
-
-
-def reference_from_tiles(images: Sequence[U8], centres_en: ArrayLike, m_per_px: float,
-                         valids: Sequence[Mask] | None = None) -> Reference:
-    """Mosaic of north-up tiles (same ground resolution) around the first one, which is the anchor.
-
-    Tiles overlap when the stride is below the footprint; overlapping pixels are the same map pixels, so
-    later tiles simply overwrite. Fractional pixel offsets are applied by resampling.
-    """
-    if len(images) == 0:
-        raise ValueError("no tiles")
-    cen = np.asarray(centres_en, float).reshape(-1, 2)
-    sizes = np.array([(im.shape[1], im.shape[0]) for im in images], float)
-    nw = np.c_[cen[:, 0] - sizes[:, 0] * m_per_px / 2, cen[:, 1] + sizes[:, 1] * m_per_px / 2]
-    se = np.c_[cen[:, 0] + sizes[:, 0] * m_per_px / 2, cen[:, 1] - sizes[:, 1] * m_per_px / 2]
-    e0, n0 = float(nw[:, 0].min()), float(nw[:, 1].max())
-    w = int(math.ceil((se[:, 0].max() - e0) / m_per_px - 1e-6))
-    h = int(math.ceil((n0 - se[:, 1].min()) / m_per_px - 1e-6))
-    out = np.zeros((h, w, 3), np.uint8)
-    valid = np.zeros((h, w), bool)
-    for i, im in enumerate(images):
-        v: Mask = np.asarray(valids[i] if valids is not None else im[..., :3].any(axis=2), bool)
-        dx, dy = (nw[i, 0] - e0) / m_per_px, (n0 - nw[i, 1]) / m_per_px
-        ix, iy = int(round(dx)), int(round(dy))
-        if abs(dx - ix) < 1e-3 and abs(dy - iy) < 1e-3:
-            hh, ww = im.shape[:2]
-            sl = np.s_[iy: iy + hh, ix: ix + ww]
-            vv = v[: out[sl].shape[0], : out[sl].shape[1]]
-            out[sl][vv] = im[: vv.shape[0], : vv.shape[1], :3][vv]
-            valid[sl] |= vv
-        else:
-            M = np.array([[1.0, 0, dx], [0, 1.0, dy]])
-            wim = cv2.warpAffine(np.ascontiguousarray(im[..., :3]), M, (w, h), flags=cv2.INTER_LINEAR)
-            wv = cv2.warpAffine(v.astype(np.uint8), M, (w, h), flags=cv2.INTER_NEAREST) > 0
-            out[wv] = wim[wv]
-            valid |= wv
-    return Reference(out, valid, np.array([e0, n0]), float(m_per_px), cen[0].copy())
-
-
-def downsample_reference(ref: Reference, m_per_px: float) -> Reference:
-    """The same reference at a coarser resolution (same outer north-west corner)."""
-    s = ref.m_per_px / m_per_px
-    # with dsize empty, cv2.resize maps with exactly fx = fy = s, so the resolution is exactly m_per_px
-    img = np.asarray(cv2.resize(ref.image, None, fx=s, fy=s, interpolation=cv2.INTER_AREA), np.uint8)
-    val = cv2.resize(ref.valid.astype(np.float32), None, fx=s, fy=s, interpolation=cv2.INTER_AREA) > 0.99
-    return Reference(img, val, ref.nw_en.copy(), float(m_per_px), ref.anchor_en.copy())
 
 
 # ------------------------------------------------------------------------------------------------

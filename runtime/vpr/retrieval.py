@@ -10,6 +10,9 @@ Pack contents written by ``mapbuild vocab`` / ``mapbuild describe`` (stage confi
                     ``vpr/pca_mean`` (D,) and ``vpr/pca_components`` (d, D); config adds ``pca_sha256``.
 ``index`` stage     blob ``vpr/index.faiss`` (``faiss.serialize_index``) when the index is approximate;
                     the exact ``IndexFlatIP`` is rebuilt from the descriptors at load (same bytes).
+
+:meth:`Retriever.query` re-ranks the VLAD shortlist by spatial verification against the pack's tile images
+(:mod:`runtime.vpr.verify`, beyond the paper) when the heading is known and the pack has its tile images.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ from runtime.vpr import index as vindex
 from runtime.vpr.conf import VprConf, conf_from_dict
 from runtime.vpr.pca import Pca
 from runtime.vpr.prepare import PreparedView, ViewCentre, prepare_view
+from runtime.vpr.verify import Verified, Verifier, VerifyConf, rerank
 from runtime.vpr.vlad import vlad
 
 F32 = NDArray[np.float32]
@@ -92,13 +96,17 @@ class QueryResult:
     heading_deg: float  # heading used (given, or the best of the tried ones)
     view: PreparedView
     seconds: dict[str, float] = field(default_factory=dict)
+    # spatial verification (runtime.vpr.verify), None when it did not run: per returned tile, its cell's
+    # correlation score and the view's nadir position at the correlation peak
+    verified: Verified | None = None
 
 
 class Retriever:
     """A pack's VPR model, loaded once. ``retrieve(view, k)`` is all the runtime needs per keyframe."""
 
     def __init__(
-        self, pack: Any, conf: VprConf, extractor: Extractor, centres: F32, pca: Pca | None, index: Any
+        self, pack: Any, conf: VprConf, extractor: Extractor, centres: F32, pca: Pca | None, index: Any,
+        verify: VerifyConf | None = None,
     ) -> None:
         self.pack = pack
         self.conf = conf
@@ -106,6 +114,7 @@ class Retriever:
         self.centres = centres
         self.pca = pca
         self.index = index
+        self.verifier = Verifier(pack, verify or VerifyConf())
 
     # --- loading -------------------------------------------------------------------------------------
     @classmethod
@@ -118,11 +127,13 @@ class Retriever:
         threads: int | None = None,
         exact: bool = False,
         compile: bool | None = None,
+        verify: VerifyConf | None = None,
     ) -> Retriever:
         """Load from a :class:`runtime.pack.MapPack` (or its path). ``extractor`` overrides the pack's own
         (it must have the same identity); ``precision``/``compile`` tune the pack's own; ``threads`` is recorded
         in its configuration for the entry point to apply (:func:`runtime.features.tuning.tune_process`: thread
-        counts are the process's); ``exact`` ignores an approximate index."""
+        counts are the process's); ``exact`` ignores an approximate index; ``verify`` configures the
+        spatial verification of :meth:`query` (default :class:`VerifyConf`)."""
         if isinstance(pack, (str, Path)):
             from runtime.pack import MapPack
 
@@ -166,7 +177,7 @@ class Retriever:
             # Only the exact index needs the descriptors in RAM (an approximate one holds its own codes).
             desc = np.asarray(pack.load(DESC_ARRAY), dtype=np.float32)
             index = vindex.build_index(desc, vindex.IndexConf())
-        return cls(pack, conf, extractor, centres, pca, index)
+        return cls(pack, conf, extractor, centres, pca, index, verify)
 
     # --- per query -----------------------------------------------------------------------------------
     @property
@@ -212,9 +223,12 @@ class Retriever:
     ) -> QueryResult:
         """Prepare (north-up, rescaled when ``camera`` and ``agl_m`` are known), describe, search. With no
         heading (and no ``R_world_cam``) ``conf.query.n_rotations`` headings are tried and the one whose
-        best match scores highest is kept."""
+        best match scores highest is kept. With a known heading the VLAD top ``verify.top_k`` (at least
+        ``k``) are re-ranked by spatial verification (:mod:`runtime.vpr.verify`) before the best ``k`` are
+        returned."""
         t0 = time.perf_counter()
-        if heading_deg is not None or R_world_cam is not None:
+        known = heading_deg is not None or R_world_cam is not None
+        if known:
             headings: list[float | None] = [heading_deg]
         else:
             n = max(1, self.conf.query.n_rotations)
@@ -226,16 +240,23 @@ class Retriever:
         t1 = time.perf_counter()
         desc = self.describe(list(views))
         t2 = time.perf_counter()
-        ids, scores = self.search(desc, k)
+        verify = known and self.verifier.available
+        ids, scores = self.search(desc, max(k, self.verifier.conf.top_k) if verify else k)
         t3 = time.perf_counter()
         best = int(np.argmax(scores[:, 0]))
         keep = ids[best] >= 0
         tid, sc = ids[best][keep], scores[best][keep]
+        checked = self.verifier.verify(views[best], tid) if verify else None
+        order = np.arange(min(k, len(tid))) if checked is None else rerank(sc, checked.scores, self.verifier.conf)[:k]
+        tid, sc = tid[order], sc[order]
+        if checked is not None:
+            checked = Verified(checked.scores[order], checked.en_map[order])
+        t4 = time.perf_counter()
         t = self.pack.tiles
         en = np.stack([t.easting[tid], t.northing[tid]], axis=1).astype(float)
         ll = np.stack([t.lon[tid], t.lat[tid]], axis=1).astype(float)
-        secs = {"prepare": t1 - t0, "describe": t2 - t1, "search": t3 - t2}
-        return QueryResult(tid, sc, en, ll, views[best].heading_deg, views[best], secs)
+        secs = {"prepare": t1 - t0, "describe": t2 - t1, "search": t3 - t2, "verify": t4 - t3}
+        return QueryResult(tid, sc, en, ll, views[best].heading_deg, views[best], secs, checked)
 
 
 def check_pack_extractor(pack: Any, identity: dict[str, Any]) -> None:

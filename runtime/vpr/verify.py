@@ -1,0 +1,219 @@
+"""Spatial verification of the VLAD shortlist (beyond the FoundLoc paper).
+
+VLAD (FoundLoc Sec. III-B, AnyLoc) throws away where in the view each feature was: two places whose views
+hold the same mix of field edges, roads and trees score alike. With the heading and the ground resolution
+known, the view and the map differ only by a translation, so each shortlisted tile can be checked by
+correlating the view with the map around it, keeping the layout VLAD ignored.
+
+What is correlated is the *doubled-angle gradient orientation* field (orientation correlation, Fitch,
+Kadyrov, Christmas & Kittler 2002), weighted by gradient magnitude:
+
+    f(p) = |g(p)| * (cos 2 theta(p), sin 2 theta(p))
+
+Doubling the angle makes an edge and the same edge with its contrast reversed equal (a field darker than
+its neighbour one year and brighter the next, a road lighter or darker than the crop), while the
+orientation still tells a north-south field edge from an east-west one. The score of a candidate tile is
+the masked normalised cross-correlation ``<f_view, f_map(. + t)> / (|f_view| |f_map(. + t)|)`` maximised
+over the translations ``t`` that put the view's nadir point inside the tile's own grid cell (a square of
+one stride around its centre), so a neighbour of the right place cannot borrow the right place's peak.
+
+The shortlist is then ranked by ``score + vlad_weight * (vlad - best vlad)``: the correlation decides
+where it is confident and VLAD breaks its near-ties. The peak also gives the nadir point's map position
+to a working pixel (``Verified.en_map``), finer than the tile centre.
+
+Chosen on real imagery (``bench/vpr_real.py``: NAIP aerial photographs of one place in ten different
+years), not on generated maps. Pure image math on arrays: :class:`Verifier` reads the tiles through the
+pack it is given.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from runtime.vpr.mosaic import Reference, reference_from_tiles
+from runtime.vpr.prepare import PreparedView
+
+F32 = NDArray[np.float32]
+F64 = NDArray[np.float64]
+U8 = NDArray[np.uint8]
+Mask = NDArray[np.bool_]
+
+
+class Verification(enum.Enum):
+    NONE = "none"  # VLAD order only (the paper)
+    ORIENTATION = "orientation"  # orientation correlation of each shortlisted tile's cell (default)
+
+
+@dataclass(frozen=True)
+class VerifyConf:
+    method: Verification = Verification.ORIENTATION
+    # shortlist length: on NAIP across years the right tile was in the VLAD top 10 / 20 / 30 for 82 / 89 /
+    # 95 % of the views (bench/vpr_real.py), and verification moves it to rank 1 from anywhere in the list
+    top_k: int = 30
+    vlad_weight: float = 1.0  # rank by correlation + vlad_weight * (VLAD cosine - the best one)
+    blur_px: float = 1.0  # Gaussian sigma before the gradients (working pixels)
+    # working resolution: views are correlated at most this many pixels on a side (larger tiles are
+    # downsampled with the view), which bounds the cost per candidate
+    max_view_px: int = 128
+    min_valid: float = 0.2  # views with less valid ground than this are not verified (VLAD order kept)
+    cache_tiles: int = 512  # decoded tile images kept between queries (consecutive keyframes overlap)
+
+
+@dataclass(frozen=True)
+class Verified:
+    """Per shortlisted tile, in the order given: the cell's correlation score and the nadir position there."""
+
+    scores: F64  # (k,) normalised correlation in [-1, 1]; -1 where nothing could be compared
+    en_map: F64  # (k, 2) the view's nadir point at the cell's correlation peak (pack CRS)
+
+
+def orientation_field(image: U8, valid: Mask, blur_px: float) -> tuple[F32, Mask]:
+    """Magnitude-weighted doubled-angle gradient field ``(H, W, 2)`` and the pixels it is defined on
+    (valid pixels whose 5x5 neighbourhood is valid: the edge of the data is not an edge of the ground)."""
+    gray = cv2.cvtColor(np.ascontiguousarray(image[..., :3]), cv2.COLOR_RGB2GRAY).astype(np.float32)
+    if blur_px > 0:
+        gray = np.asarray(cv2.GaussianBlur(gray, (0, 0), blur_px), np.float32)
+    gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0)
+    gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1)
+    mag = np.hypot(gx, gy)
+    inner = cv2.erode(np.asarray(valid, np.uint8), np.ones((5, 5), np.uint8)) > 0
+    # |g| (cos 2t, sin 2t) = (gx^2 - gy^2, 2 gx gy) / |g|; no global contrast normalisation: the normalised
+    # cross-correlation it feeds is invariant to a scale of either field
+    denom = mag + 1e-6
+    out = np.dstack([(gx * gx - gy * gy) / denom, (2.0 * gx * gy) / denom]).astype(np.float32)
+    out[~inner] = 0.0
+    return out, inner
+
+
+def cell_correlation(view_field: F32, view_mask: Mask, ref_field: F32, nadir_px: F64, cell_px: F64,
+                     half_px: float) -> tuple[float, F64]:
+    """Best masked normalised cross-correlation of the view over the reference with the view's nadir
+    pixel inside the square cell ``cell_px +- half_px`` (reference pixels), and where that nadir lands.
+
+    The reference must be padded so every such placement fits (:func:`_padded`)."""
+    h, w = view_mask.shape
+    # placements (template top-left, reference pixels) that put the nadir pixel inside the cell: only the
+    # reference under those is correlated
+    x0 = max(0, int(math.ceil(cell_px[0] - half_px - nadir_px[0])))
+    y0 = max(0, int(math.ceil(cell_px[1] - half_px - nadir_px[1])))
+    x1 = min(ref_field.shape[1] - w, int(math.floor(cell_px[0] + half_px - nadir_px[0])))
+    y1 = min(ref_field.shape[0] - h, int(math.floor(cell_px[1] + half_px - nadir_px[1])))
+    if h == 0 or w == 0 or x1 < x0 or y1 < y0:
+        return -1.0, np.full(2, np.nan)
+    crop = np.ascontiguousarray(ref_field[y0: y1 + h, x0: x1 + w])
+    mask = np.repeat(view_mask.astype(np.float32)[..., None], 2, axis=2)
+    res = cv2.matchTemplate(crop, view_field, cv2.TM_CCORR_NORMED, mask=mask)
+    # flat reference areas give 0/0: no evidence, not a match
+    res = np.nan_to_num(res, nan=-1.0, posinf=-1.0, neginf=-1.0)
+    iy, ix = np.unravel_index(int(np.argmax(res)), res.shape)
+    return float(res[iy, ix]), np.array([x0 + ix + nadir_px[0], y0 + iy + nadir_px[1]], float)
+
+
+def rerank(vlad: F64, verified: F64, conf: VerifyConf) -> NDArray[np.int64]:
+    """Order of the shortlist (indices, best first): correlation + ``vlad_weight`` * (VLAD - best VLAD);
+    ties keep the VLAD order."""
+    v = np.asarray(vlad, float)
+    key = np.asarray(verified, float) + conf.vlad_weight * (v - (v.max() if v.size else 0.0))
+    return np.asarray(np.argsort(-key, kind="stable"), np.int64)
+
+
+class Verifier:
+    """Verifies a view against shortlisted tiles of one pack (its full-size tile images: a pack slimmed
+    with ``mapbuild export --onboard`` has none, and :attr:`available` is False)."""
+
+    def __init__(self, pack: Any, conf: VerifyConf) -> None:
+        from runtime.pack.format import TILE_IMAGES
+
+        self.pack = pack
+        self.conf = conf
+        self.available = conf.method is not Verification.NONE and bool(pack.has_array(TILE_IMAGES))
+        self._tiles: OrderedDict[int, U8] = OrderedDict()
+
+    def verify(self, view: PreparedView, tile_ids: NDArray[np.int64]) -> Verified | None:
+        """Scores of ``tile_ids`` for ``view`` (north-up, as prepared for the query); None when the view
+        has too little valid ground or verification is not available."""
+        if not self.available or view.valid_fraction < self.conf.min_valid or len(tile_ids) == 0:
+            return None
+        grid = self.pack.grid
+        gsd = float(grid.gsd_m)
+        view_mpp = float(view.m_per_px) if view.m_per_px is not None else gsd
+        work_mpp = max(gsd, view_mpp * max(view.valid.shape) / self.conf.max_view_px)
+        vimg, vvalid = _resample(view.image, view.valid, view_mpp / work_mpp)
+        vfield, vmask = orientation_field(vimg, vvalid, self.conf.blur_px)
+        if vmask.sum() < 16:
+            return None
+        h, w = vmask.shape
+        off = np.asarray(view.centre_offset_en_m, float)
+        nadir = np.array([(w - 1) / 2 - off[0] / work_mpp, (h - 1) / 2 + off[1] / work_mpp])
+        # the map a placement can see: the cell, widened by the view's reach from its nadir point
+        reach_m = float(np.max(np.abs(np.r_[nadir, w - 1 - nadir[0], h - 1 - nadir[1]]))) * work_mpp
+        scores = np.full(len(tile_ids), -1.0)
+        en = np.full((len(tile_ids), 2), np.nan)
+        for i, tid in enumerate(np.asarray(tile_ids, np.int64)):
+            ref = self._reference(int(tid), float(grid.stride_m) / 2 + reach_m + work_mpp, work_mpp)
+            rfield, _ = orientation_field(ref.image, ref.valid, self.conf.blur_px)
+            rfield, ref = _padded(rfield, ref, h, w)
+            cell = ref.en_to_px(ref.anchor_en)[0]
+            s, px = cell_correlation(vfield, vmask, rfield, nadir, cell, float(grid.stride_m) / 2 / work_mpp)
+            scores[i] = s
+            if np.isfinite(px).all():
+                en[i] = ref.px_to_en(px)[0]
+        return Verified(scores, en)
+
+    def _reference(self, tile_id: int, half_m: float, work_mpp: float) -> Reference:
+        """The tile and every tile overlapping the square ``half_m`` around its centre, mosaicked north-up
+        at ``work_mpp``; its anchor is the tile's centre."""
+        t = self.pack.tiles
+        e, n = float(t.easting[tile_id]), float(t.northing[tile_id])
+        b = t.bounds  # min_e, min_n, max_e, max_n
+        near = np.flatnonzero((b[:, 2] > e - half_m) & (b[:, 0] < e + half_m)
+                              & (b[:, 3] > n - half_m) & (b[:, 1] < n + half_m))
+        ids = [tile_id] + [int(i) for i in near if int(i) != tile_id]
+        ref = reference_from_tiles([self._tile(i) for i in ids],
+                                   np.stack([t.easting[ids], t.northing[ids]], axis=1), float(self.pack.grid.gsd_m))
+        s = ref.m_per_px / work_mpp
+        if abs(s - 1) < 1e-6:
+            return ref
+        img, val = _resample(ref.image, ref.valid, s)
+        return Reference(img, val, ref.nw_en.copy(), ref.m_per_px / s, ref.anchor_en.copy())
+
+    def _tile(self, tile_id: int) -> U8:
+        img = self._tiles.pop(tile_id, None)
+        if img is None:
+            img = np.asarray(self.pack.tile_images([tile_id])[0])
+        self._tiles[tile_id] = img
+        while len(self._tiles) > self.conf.cache_tiles:
+            self._tiles.popitem(last=False)
+        return img
+
+
+def _resample(image: U8, valid: Mask, s: float) -> tuple[U8, Mask]:
+    """``image`` and ``valid`` scaled by ``s`` (area averaging when shrinking); the mask stays strict."""
+    if abs(s - 1) < 1e-6:
+        return image, np.asarray(valid, bool)
+    interp = cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
+    img = np.asarray(cv2.resize(image, None, fx=s, fy=s, interpolation=interp), np.uint8)
+    val = cv2.resize(np.asarray(valid, np.float32), (img.shape[1], img.shape[0]), interpolation=cv2.INTER_AREA) > 0.99
+    return img, val
+
+
+def _padded(field: F32, ref: Reference, h: int, w: int) -> tuple[F32, Reference]:
+    """The reference field zero-padded by the view's size on every side, so placements that leave the
+    mapped area are scored (on their overlap) instead of skipped; zero means 'no map here'."""
+    out = cv2.copyMakeBorder(field, h, h, w, w, cv2.BORDER_CONSTANT, value=(0.0, 0.0))
+    nw = ref.nw_en + np.array([-w * ref.m_per_px, h * ref.m_per_px])
+    valid = np.zeros(out.shape[:2], bool)
+    valid[h: h + ref.valid.shape[0], w: w + ref.valid.shape[1]] = ref.valid
+    return np.asarray(out, np.float32), Reference(np.zeros((1, 1, 3), np.uint8), valid, nw, ref.m_per_px,
+                                                  ref.anchor_en.copy())
+
+
+__all__ = ["Verification", "Verified", "Verifier", "VerifyConf", "cell_correlation", "orientation_field", "rerank"]
