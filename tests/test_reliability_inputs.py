@@ -140,9 +140,7 @@ FLIGHT_CASES = [
     ("cam-escape", "cam0/data.csv", ("cell", 2, 1, "../../../../etc/hostname"), ["cam0/data.csv:2", "inside data/"]),
     ("cam-absolute", "cam0/data.csv", ("cell", 3, 1, "/etc/hostname"), ["cam0/data.csv:3", "inside data/"]),
     ("cam-huge-ts", "cam0/data.csv", ("cell", 3, 0, "9" * 30), ["cam0/data.csv:3", "int64"]),
-    ("range-inf", "range0/data.csv", ("cell", 3, 1, "-inf"), ["range0/data.csv:3", "not finite"]),
-    ("baro-nan", "baro0/data.csv", ("cell", 2, 1, "NaN"), ["baro0/data.csv:2", "not finite"]),
-    ("heading-nan", "heading0/data.csv", ("cell", 2, 1, "nan"), ["heading0/data.csv:2", "not finite"]),
+    ("range-text", "range0/data.csv", ("cell", 3, 1, "far"), ["range0/data.csv:3", "not a number"]),
     ("imu-wrong-columns", "imu0/data.csv", ("header", "#timestamp [ns],gx,gy,gz,ax,ay,az"),
      ["imu0/data.csv:1", "missing column"]),
     ("imu-short-row", "imu0/data.csv", ("truncate_line", 8), ["imu0/data.csv:8", "fewer than"]),
@@ -157,7 +155,8 @@ FLIGHT_CASES = [
     ("imu-yaml", "imu0/sensor.yaml", ("bytes", b"rate_hz: 200\n"), ["imu0/sensor.yaml", "noise"]),
     ("imu-T_BS", "imu0/sensor.yaml", ("yaml_set", "T_BS", [2, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]),
      ["imu0/sensor.yaml", "rigid"]),
-]  # ground truth is never a refusal: tests/test_run_without_truth.py
+]  # ground truth is never a refusal (tests/test_run_without_truth.py), nor inf/nan range, baro or heading
+#   samples (tests/test_flight_nonfinite.py)
 
 
 def mutate(flight: Path, rel: str, how: tuple) -> None:

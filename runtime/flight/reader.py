@@ -3,7 +3,9 @@
 ``Flight.open(path)`` parses and validates every CSV and YAML up front (they are small: a 10-minute flight's
 IMU is 120 000 rows) and reads images only when iterated, one at a time. Every problem with what the localizer
 uses (camera, IMU, range, baro, heading) is raised as a :class:`~runtime.errors.FlightFormatError` naming the
-file and, for CSV content, the line.
+file and, for CSV content, the line. The one exception is a non-finite sample (``inf``, ``nan``) of range, baro or
+heading, which real sensors write when out of range or on a dropout: it is left out and counted in
+:attr:`Flight.notes` (a series with no finite sample is the sensor absent). IMU and camera values must be finite.
 
 Ground truth (``state_groundtruth_estimate0``, ``gnss0``, ``gnss_cam0``) is never needed to localize: a real
 flight may have none, or a truth another tool wrote with fewer columns. A problem there is a note in
@@ -36,10 +38,15 @@ I64 = NDArray[np.int64]
 
 # --- CSV parsing --------------------------------------------------------------------------------------
 def read_csv(
-    path: Path, required: tuple[str, ...], *, text_columns: tuple[str, ...] = (), monotonic: bool = True
+    path: Path, required: tuple[str, ...], *, text_columns: tuple[str, ...] = (), monotonic: bool = True,
+    drop_nonfinite: bool = False,
 ) -> dict[str, Any]:
     """Columns of a sensor CSV by key (``format.column_key``): ``timestamp`` as int64 ns, text columns as
     lists of str, the other required columns as float64. Unknown columns are ignored; CRLF is accepted.
+
+    A number that is not finite (``inf``, ``nan``) is an error unless ``drop_nonfinite``: then its row is left
+    out of every column and ``_dropped`` counts the rows left out. Timestamps are checked on every row first,
+    so a dropped row with a bad or repeated timestamp is still an error.
     """
     if not path.is_file():
         raise FlightFormatError(path, "required file is missing")
@@ -86,7 +93,7 @@ def read_csv(
             except (ValueError, OverflowError):
                 pass
             else:
-                if key == "timestamp" or np.isfinite(arr0).all():
+                if key == "timestamp" or drop_nonfinite or np.isfinite(arr0).all():
                     out[key] = arr0
                     continue
         if key in text_columns:
@@ -115,7 +122,7 @@ def read_csv(
                     cell = row[col] if col < len(row) else "<missing>"
                     raise FlightFormatError(path, f"column {key!r}: {cell!r} is not a number", line=ln) from None
             bad = np.flatnonzero(~np.isfinite(arr))
-            if bad.size:
+            if bad.size and not drop_nonfinite:
                 raise FlightFormatError(path, f"column {key!r} is not finite", line=line_nos[int(bad[0])])
             out[key] = arr
     if monotonic and "timestamp" in out and n > 1:
@@ -125,6 +132,19 @@ def read_csv(
             raise FlightFormatError(path, f"timestamp {out['timestamp'][i]} does not increase "
                                           f"(previous {out['timestamp'][i - 1]})", line=line_nos[i])
     out["_lines"] = np.asarray(line_nos, dtype=np.int64)
+    out["_dropped"] = 0
+    if drop_nonfinite:
+        numeric = [k for k in required if k != "timestamp" and k not in text_columns]
+        keep = np.ones(n, dtype=bool)
+        for key in numeric:
+            keep &= np.isfinite(out[key])
+        if not keep.all():
+            for key in ("timestamp", "_lines", *numeric):
+                out[key] = out[key][keep]
+            for key in text_columns:
+                if key in out:
+                    out[key] = [v for v, k in zip(out[key], keep, strict=True) if k]
+            out["_dropped"] = int(n - keep.sum())
     return out
 
 
@@ -273,7 +293,8 @@ class Flight:
     gnss_cam: GnssSeries | None = None
     groundtruth: GroundTruth | None = None
     metadata: dict[str, Any] = field(default_factory=dict)
-    # what was wrong with the ground truth and left out (one line each; see the module docstring)
+    # what was left out, one line each: a problem with the ground truth, non-finite range/baro/heading samples
+    # (see the module docstring)
     notes: list[str] = field(default_factory=list)
     _frame_lines: I64 = field(default_factory=lambda: np.zeros(0, np.int64), repr=False)
 
@@ -302,9 +323,9 @@ class Flight:
         notes: list[str] = []
         return cls(
             path=root, camera=camera, frame_t_ns=cam["timestamp"], frame_files=files, imu=imu,
-            range=_read_series(mav / ff.RANGE, ff.RANGE_COLUMNS),
-            baro=_read_series(mav / ff.BARO, ff.BARO_COLUMNS),
-            heading=_read_series(mav / ff.HEADING, ff.HEADING_COLUMNS),
+            range=_read_series(mav / ff.RANGE, ff.RANGE_COLUMNS, "range", notes),
+            baro=_read_series(mav / ff.BARO, ff.BARO_COLUMNS, "baro", notes),
+            heading=_read_series(mav / ff.HEADING, ff.HEADING_COLUMNS, "heading", notes),
             gnss=_truth(_read_gnss, mav / ff.GNSS, notes), gnss_cam=_truth(_read_gnss, mav / ff.GNSS_CAM, notes),
             groundtruth=_truth(lambda d: _read_groundtruth(d, notes), mav / ff.GROUNDTRUTH, notes),
             metadata=metadata, _frame_lines=cam["_lines"], notes=notes,
@@ -342,10 +363,23 @@ def _read_imu(d: Path) -> ImuData:
     return ImuData(c["timestamp"], gyro, accel, rate, noise, _T_BS(y, d / ff.SENSOR_YAML))
 
 
-def _read_series(d: Path, columns: tuple[str, ...]) -> Series | None:
+def _read_series(d: Path, columns: tuple[str, ...], sensor: str, notes: list[str]) -> Series | None:
+    """A scalar sensor's samples, or None when it is absent. Real rangefinders write ``inf`` out of range and
+    baros/compasses ``nan`` on a dropout: such samples are left out (and counted in ``notes``), not a reason to
+    refuse the flight; a series with no finite sample at all is the sensor absent."""
     if not d.is_dir():
         return None
-    c = read_csv(d / ff.DATA_CSV, ff.keys(columns))
+    path = d / ff.DATA_CSV
+    c = read_csv(path, ff.keys(columns), drop_nonfinite=True)
+    dropped: int = c["_dropped"]
+    if dropped and len(c["timestamp"]) == 0:
+        notes.append(f"{sensor} left out: all {dropped} samples of {path} are not finite (inf/nan); "
+                     f"the flight runs as if it had no {sensor} sensor")
+        return None
+    if dropped:
+        total = dropped + len(c["timestamp"])
+        notes.append(f"{sensor}: {dropped} of {total} samples of {path} are not finite (inf/nan) and were "
+                     "left out")
     return Series(c["timestamp"], c[ff.column_key(columns[1])])
 
 

@@ -131,7 +131,7 @@ def _run(rc: RunConf, inputs: RunInputs, spec: Any, source: Any, pack: Any, *, s
     # make_query is looked up here, in this module, so a caller can wrap the keyframe query
     query_fn = None if no_vpr else make_query(pack, source, rc)
     external = _external_retrievals(inputs.retrievals, pack) if inputs.retrievals is not None else []
-    notes: list[str] = list(getattr(flight, "notes", None) or [])  # ground truth left out (runtime.flight.reader)
+    notes: list[str] = list(getattr(flight, "notes", None) or [])  # truth, sensor samples left out (flight.reader)
     for note in notes:
         say(f"  note: {note}")
     notes += _check_registration(pack, conf, query_fn is not None, say)

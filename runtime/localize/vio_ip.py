@@ -20,7 +20,9 @@ def initial_pose_from_truth(flight: Any, pack: Any, t: int) -> tuple[F64, float]
     if gt is None:
         from runtime.flight.format import GROUNDTRUTH_COLUMNS
 
-        why = "; ".join(getattr(flight, "notes", None) or []) or "there is none"
+        # the flight's notes also count left-out sensor samples: only the truth's ones say why it is missing
+        truth_notes = [n for n in getattr(flight, "notes", None) or [] if n.startswith("ground truth")]
+        why = "; ".join(truth_notes) or "there is none"
         raise ConfigError("pipeline.baseline", f"vio-ip: {flight.path}: needs the known initial pose from "
                           f"state_groundtruth_estimate0/data.csv, columns {list(GROUNDTRUTH_COLUMNS[:8])}, and "
                           f"the geodetic origin of its sensor.yaml ({why})", hint="use another baseline")
