@@ -219,11 +219,11 @@ def run_pair(retriever: Any, queries: Sequence[Query], known: bool) -> tuple[flo
     return hits1 / len(queries), hits5 / len(queries)
 
 
-def time_queries(pack: Path, queries: Sequence[Query], n: int) -> float:
+def time_queries(pack: Path, queries: Sequence[Query], n: int, verify: Any = None) -> float:
     """Median seconds of the runtime's ``Retriever.query`` (heading known), uncached extractor, one thread."""
     from runtime.vpr.retrieval import Retriever
 
-    r = Retriever.from_pack(pack, threads=1)
+    r = Retriever.from_pack(pack, threads=1, verify=verify)
     r.query(queries[0].image, heading_deg=queries[0].heading_deg, k=5)  # warm
     ts = []
     for q in queries[:n]:
@@ -287,30 +287,39 @@ def evaluate_setting(
     modes: Sequence[str],
     work: Path,
     n_timed: int,
+    verifies: Sequence[str] = ("orientation",),
 ) -> list[SettingResult]:
     from runtime.features.extractor import make_extractor
     from runtime.vpr.conf import resolve_vpr
     from runtime.vpr.retrieval import Retriever
+    from runtime.vpr.verify import Verification, VerifyConf
 
     years = naip_years()
     tag = conf_tag(preset, overrides)
     cached = CachedExtractor(make_extractor(resolve_vpr(preset, overrides).extractor))
     packs = {y: build_pack(years[y], preset, overrides, work, tag) for y in maps}
     out = []
-    for mode in modes:
-        pairs = []
-        for y in maps:
-            r = Retriever.from_pack(packs[y], extractor=cached)
-            for qy, qs in queries[mode].items():
-                if qy != y:
-                    pairs.append(PairResult(y, qy, *run_pair(r, qs, known=mode != "unknown")))
-        out.append(SettingResult(name, mode, pairs, float("nan"), float("nan")))
-    first = packs[maps[0]]
-    qs = next(iter(queries["known" if "known" in queries else modes[0]].values()))
-    t = time_queries(first, qs, n_timed)
-    hz = extractor_hz(first)
+    for method in verifies:
+        vc = VerifyConf(method=Verification(method))
+        label = name if vc.method is Verification.ORIENTATION else f"{name} (VLAD only)"
+        done = []
+        for mode in modes:
+            pairs = []
+            for y in maps:
+                r = Retriever.from_pack(packs[y], extractor=cached, verify=vc)
+                for qy, qs in queries[mode].items():
+                    if qy != y:
+                        pairs.append(PairResult(y, qy, *run_pair(r, qs, known=mode != "unknown")))
+            done.append(SettingResult(label, mode, pairs, float("nan"), float("nan")))
+        first = packs[maps[0]]
+        qs = next(iter(queries["known" if "known" in queries else modes[0]].values()))
+        t = time_queries(first, qs, n_timed, vc)
+        for s in done:
+            s.query_s = t
+        out += done
+    hz = extractor_hz(packs[maps[0]])
     for s in out:
-        s.query_s, s.hz = t, hz
+        s.hz = hz
     return out
 
 
@@ -321,7 +330,9 @@ def mild_pairs(years: Sequence[int]) -> set[tuple[int, int]]:
 
 
 # --- brighton ----------------------------------------------------------------------------------------------
-def brighton(preset: str, overrides: dict[str, Any], work: Path) -> tuple[float, float, int]:
+def brighton(
+    preset: str, overrides: dict[str, Any], work: Path, verify: str = "orientation"
+) -> tuple[float, float, int]:
     """(R@1, R@5 within 15 m, photos) of the real photos, heading and altitude given, against the ortho."""
     import cv2
 
@@ -342,8 +353,10 @@ def brighton(preset: str, overrides: dict[str, Any], work: Path) -> tuple[float,
             vpr_overrides=_merge(overrides, {"vocab": {"n_clusters": 16}}),
             quiet=True,
         )
+    from runtime.vpr.verify import Verification, VerifyConf
+
     pack = MapPack.open(out)
-    r = Retriever.from_pack(pack)
+    r = Retriever.from_pack(pack, verify=VerifyConf(method=Verification(verify)))
     cam = PinholeRadTan(1600, 900, FC300S_FU, FC300S_FU, 799.5, 449.5)
     hit1 = hit5 = n = 0
     with open(BRIGHTON / "photos.csv") as f:
@@ -550,6 +563,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--queries", type=int, default=None, help="query views per query year [12 quick, 24]")
     ap.add_argument("--modes", default="known", help="comma-separated of known, north, unknown [known]")
     ap.add_argument("--finalists", type=int, default=2, help="after the sweep, rerun this many on all 90 pairs")
+    ap.add_argument(
+        "--verify",
+        default="orientation,none",
+        help="spatial verification methods, comma-separated of orientation, none [orientation,none]",
+    )
     ap.add_argument("--pairs", action="store_true", help="print the per-pair R@1 grid of every setting")
     ap.add_argument("--no-brighton", action="store_true")
     ap.add_argument("--work", type=Path, help="keep packs here (reused across runs) instead of a temp dir")
@@ -588,6 +606,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--settings: unknown {unknown}; choose from {', '.join(ROOTSIFT_SWEEP)}")
     maps = sorted(years) if args.maps == "all" else [int(y) for y in args.maps.split(",")]
     modes = args.modes.split(",")
+    verifies = [v for v in args.verify.split(",") if v]
     nq = args.queries or (12 if args.quick else 24)
     work = args.work or Path(tempfile.mkdtemp(prefix="vpr_real-"))
     work.mkdir(parents=True, exist_ok=True)
@@ -615,8 +634,8 @@ def main(argv: list[str] | None = None) -> int:
     results: list[SettingResult] = []
     for name in names:
         preset, ov = ROOTSIFT_SWEEP[name]
-        results += evaluate_setting(name, preset, ov, maps, queries, modes, work, n_timed=min(nq, 10))
-        for r in results[-len(modes) :]:
+        results += evaluate_setting(name, preset, ov, maps, queries, modes, work, min(nq, 10), verifies)
+        for r in results[-len(modes) * len(verifies) :]:
             m1, m5, w1, w5 = r.stats()
             print(
                 f"  {name} [{r.mode}]: R@1 {m1:.3f} R@5 {m5:.3f} worst pair R@1 {w1:.2f} R@5 {w5:.2f}, "
@@ -641,7 +660,7 @@ def main(argv: list[str] | None = None) -> int:
         fin = []
         for name in fin_names:
             preset, ov = ROOTSIFT_SWEEP[name]
-            fin += evaluate_setting(name, preset, ov, sorted(years), queries, modes, work, n_timed=min(nq, 10))
+            fin += evaluate_setting(name, preset, ov, sorted(years), queries, modes, work, min(nq, 10), verifies)
         print_table(fin, mild)
         for s in fin:
             print_pairs(s)
@@ -650,11 +669,12 @@ def main(argv: list[str] | None = None) -> int:
             "\nBrighton Beach: 18 real DJI photos (heading and altitude given) vs its 0.5 m orthophoto, "
             "40 m tiles every 20 m, 16 clusters, within 15 m (smoke check)\n"
         )
-        print("| setting | R@1 | R@5 | photos |\n|---|---:|---:|---:|")
+        print("| setting | verification | R@1 | R@5 | photos |\n|---|---|---:|---:|---:|")
         for name in dict.fromkeys(["default", "rootsift-fast", *names]):
             preset, ov = ROOTSIFT_SWEEP[name]
-            b1, b5, bn = brighton(preset, ov, work)
-            print(f"| {name} | {b1:.2f} | {b5:.2f} | {bn} |")
+            for v in verifies:
+                b1, b5, bn = brighton(preset, ov, work, v)
+                print(f"| {name} | {v} | {b1:.2f} | {b5:.2f} | {bn} |")
     print(
         "\nThe rootsift defaults were chosen on this benchmark (real NAIP imagery across years: worst pair first, "
         "then the mean), not on generated maps. Times: one thread on a shared, loaded CPU (noisy)."

@@ -23,6 +23,7 @@ from runtime.localize.keyframes import KeyframeConf
 from runtime.vio.conf import PRESETS as VIO_PRESETS
 from runtime.vio.conf import VioConf
 from runtime.vpr.large import RegionConf
+from runtime.vpr.verify import VerifyConf
 
 
 @dataclass(frozen=True)
@@ -71,6 +72,8 @@ class VprRunConf:
 
     threads: int | None = None  # the extractor's intra-op threads (None: the pack's extractor setting)
     exact_index: bool = False  # search the descriptors exhaustively even where the pack has an approximate index
+    # spatial verification of the VLAD shortlist when the heading is known (runtime.vpr.verify; beyond the paper)
+    verify: VerifyConf = field(default_factory=VerifyConf)
 
 
 @dataclass(frozen=True)

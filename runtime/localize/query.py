@@ -130,7 +130,9 @@ def make_query(pack: Any, flight: Any, conf: PipelineConf | RunConf) -> Callable
     The keyframe is orthorectified to a north-up view at the pack's ground resolution, centred on the point
     below the camera (so a matching tile's centre is the drone's position), with the VIO attitude (tilt)
     and the heading from, in order: the job's (the fusion's :meth:`Fusion.query_heading`), the compass, or
-    a search over ``n_rotations`` headings keeping the one whose best match scores highest. With a fused
+    a search over ``n_rotations`` headings keeping the one whose best match scores highest. With a known
+    heading the VLAD shortlist is re-ranked by spatial verification (``conf.vpr.verify``,
+    :mod:`runtime.vpr.verify`) before the best ``top_k`` go on. With a fused
     prior in the job (after a trusted alignment) the tiles near it are searched first (``conf.region``,
     :class:`runtime.vpr.large.RegionSearch`); ``QueryResult.region`` says how each query was answered.
     ``conf.onnx_model`` describes with that ONNX export instead of torch (refused unless it is the pack's
@@ -139,6 +141,7 @@ def make_query(pack: Any, flight: Any, conf: PipelineConf | RunConf) -> Callable
     """
     from runtime.vpr.large import RegionSearch
     from runtime.vpr.retrieval import Retriever
+    from runtime.vpr.verify import rerank
 
     vpr = conf.vpr if isinstance(conf, RunConf) else VprRunConf()
     conf = conf.pipeline if isinstance(conf, RunConf) else conf
@@ -147,7 +150,8 @@ def make_query(pack: Any, flight: Any, conf: PipelineConf | RunConf) -> Callable
         from runtime.features.onnx_backend import open_for_pack
 
         onnx = open_for_pack(conf.onnx_model, pack)
-    retriever = Retriever.from_pack(pack, extractor=onnx, threads=vpr.threads, exact=vpr.exact_index)
+    retriever = Retriever.from_pack(pack, extractor=onnx, threads=vpr.threads, exact=vpr.exact_index,
+                                    verify=vpr.verify)
     region = RegionSearch(retriever.index, pack.grid, pack.tiles, conf.region)
     use_reg = conf.registration and conf.baseline is Baseline.FULL and can_register(pack)
     n_rot = max(1, int(retriever.conf.query.n_rotations))
@@ -159,11 +163,16 @@ def make_query(pack: Any, flight: Any, conf: PipelineConf | RunConf) -> Callable
         yaws, source = _headings(job, convergence, n_rot)
         views = _views(retriever, job, yaws, flight.camera)
         desc = retriever.describe(list(views))
+        verify = len(views) == 1 and retriever.verifier.available  # a known heading (not a heading search)
+        k = max(conf.top_k, retriever.verifier.conf.top_k) if verify else conf.top_k
         # the whole map unless the prior's region answers
-        found: RegionResult = region.search(desc, conf.top_k, job.prior)
-        best, tid = found.row, found.ids
+        found: RegionResult = region.search(desc, k, job.prior)
+        best, tid, sc = found.row, found.ids, found.scores.astype(float)
+        checked = retriever.verifier.verify(views[best], tid) if verify else None
+        order = np.arange(min(conf.top_k, len(tid))) if checked is None else rerank(sc, checked.scores,
+                                                                                   retriever.verifier.conf)
+        tid, sc = tid[order[: conf.top_k]], sc[order[: conf.top_k]]
         en = np.stack([pack.tiles.easting[tid], pack.tiles.northing[tid]], axis=1).astype(float)
-        sc = found.scores.astype(float)
         reg = _register(pack, views[best], tid, en, sc, conf) if use_reg and job.agl_m else None
         return QueryResult(tid, sc, en, source, yaws[best], job.agl_m, found.record(), reg)
 

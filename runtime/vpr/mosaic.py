@@ -43,11 +43,12 @@ class Reference:
 
 
 def reference_from_tiles(images: Sequence[U8], centres_en: ArrayLike, m_per_px: float,
-                         valids: Sequence[Mask] | None = None) -> Reference:
+                         valids: Sequence[Mask] | None = None, snap: bool = False) -> Reference:
     """Mosaic of north-up tiles (same ground resolution) around the first one, which is the anchor.
 
     Tiles overlap when the stride is below the footprint; overlapping pixels are the same map pixels, so
-    later tiles simply overwrite. Fractional pixel offsets are applied by resampling.
+    later tiles simply overwrite. Fractional pixel offsets are applied by resampling, or with ``snap``
+    rounded to whole pixels (at most half a pixel of error, several times faster).
     """
     if len(images) == 0:
         raise ValueError("no tiles")
@@ -64,7 +65,7 @@ def reference_from_tiles(images: Sequence[U8], centres_en: ArrayLike, m_per_px: 
         v: Mask = np.asarray(valids[i], bool) if valids is not None else _nonblack(im)
         dx, dy = (nw[i, 0] - e0) / m_per_px, (n0 - nw[i, 1]) / m_per_px
         ix, iy = int(round(dx)), int(round(dy))
-        if abs(dx - ix) < 1e-3 and abs(dy - iy) < 1e-3:
+        if snap or (abs(dx - ix) < 1e-3 and abs(dy - iy) < 1e-3):
             hh, ww = im.shape[:2]
             sl = np.s_[iy: iy + hh, ix: ix + ww]
             vv = v[: out[sl].shape[0], : out[sl].shape[1]]
@@ -74,7 +75,7 @@ def reference_from_tiles(images: Sequence[U8], centres_en: ArrayLike, m_per_px: 
             M = np.array([[1.0, 0, dx], [0, 1.0, dy]])
             wim = cv2.warpAffine(np.ascontiguousarray(im[..., :3]), M, (w, h), flags=cv2.INTER_LINEAR)
             wv = cv2.warpAffine(v.astype(np.uint8), M, (w, h), flags=cv2.INTER_NEAREST) > 0
-            out[wv] = wim[wv]
+            np.copyto(out, wim, where=wv[..., None])
             valid |= wv
     return Reference(out, valid, np.array([e0, n0]), float(m_per_px), cen[0].copy())
 

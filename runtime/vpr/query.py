@@ -84,7 +84,23 @@ def query_image(
 
 
 def answer(retriever: Retriever, res: QueryResult, *, image: Path, pack: Path, heading_given: bool) -> dict[str, Any]:
-    """The JSON answer of ``foundloc query``: the query, the pack, and the ranked tiles with their positions."""
+    """The JSON answer of ``foundloc query``: the query, the pack, and the ranked tiles with their positions.
+
+    ``score`` is the VLAD cosine; with spatial verification (``verified``: a known heading and a pack with its
+    tile images) each result also has ``verify_score`` (its cell's correlation, :mod:`runtime.vpr.verify`)
+    and ``nadir_easting``/``nadir_northing`` (where the correlation puts the point below the camera), and the
+    ranks are those of the verified order."""
+    v = res.verified
+    results = []
+    for i, (t, s, en, ll) in enumerate(zip(res.tile_ids, res.scores, res.en_map, res.lonlat, strict=True)):
+        row: dict[str, Any] = {"rank": i + 1, "tile_id": int(t), "score": float(s), "lat": float(ll[1]),
+                               "lon": float(ll[0]), "easting": float(en[0]), "northing": float(en[1])}
+        if v is not None:
+            row["verify_score"] = float(v.scores[i])
+            finite = bool(np.isfinite(v.en_map[i]).all())
+            row["nadir_easting"] = float(v.en_map[i, 0]) if finite else None
+            row["nadir_northing"] = float(v.en_map[i, 1]) if finite else None
+        results.append(row)
     return {
         "image": str(image),
         "pack": str(pack),
@@ -94,19 +110,9 @@ def answer(retriever: Retriever, res: QueryResult, *, image: Path, pack: Path, h
         "heading_given": heading_given,
         "rescaled": res.view.m_per_px is not None,
         "valid_fraction": round(res.view.valid_fraction, 4),
-        "seconds": {k2: round(v, 4) for k2, v in res.seconds.items()},
-        "results": [
-            {
-                "rank": i + 1,
-                "tile_id": int(t),
-                "score": float(s),
-                "lat": float(ll[1]),
-                "lon": float(ll[0]),
-                "easting": float(en[0]),
-                "northing": float(en[1]),
-            }
-            for i, (t, s, en, ll) in enumerate(zip(res.tile_ids, res.scores, res.en_map, res.lonlat, strict=True))
-        ],
+        "verified": v is not None,
+        "seconds": {k2: round(val, 4) for k2, val in res.seconds.items()},
+        "results": results,
     }
 
 

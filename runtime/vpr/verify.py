@@ -135,7 +135,7 @@ class Verifier:
         self.pack = pack
         self.conf = conf
         self.available = conf.method is not Verification.NONE and bool(pack.has_array(TILE_IMAGES))
-        self._tiles: OrderedDict[int, U8] = OrderedDict()
+        self._tiles: OrderedDict[tuple[int, int], U8] = OrderedDict()
 
     def verify(self, view: PreparedView, tile_ids: NDArray[np.int64]) -> Verified | None:
         """Scores of ``tile_ids`` for ``view`` (north-up, as prepared for the query); None when the view
@@ -143,9 +143,11 @@ class Verifier:
         if not self.available or view.valid_fraction < self.conf.min_valid or len(tile_ids) == 0:
             return None
         grid = self.pack.grid
-        gsd = float(grid.gsd_m)
-        view_mpp = float(view.m_per_px) if view.m_per_px is not None else gsd
-        work_mpp = max(gsd, view_mpp * max(view.valid.shape) / self.conf.max_view_px)
+        view_mpp = float(view.m_per_px) if view.m_per_px is not None else float(grid.gsd_m)
+        # working tiles of a whole number of pixels, no larger than the view's working size allows
+        side_m = view_mpp * max(view.valid.shape)
+        tile_work_px = max(8, min(int(grid.tile_px), round(self.conf.max_view_px * grid.footprint_m / side_m)))
+        work_mpp = float(grid.footprint_m) / tile_work_px
         vimg, vvalid = _resample(view.image, view.valid, view_mpp / work_mpp)
         vfield, vmask = orientation_field(vimg, vvalid, self.conf.blur_px)
         if vmask.sum() < 16:
@@ -158,7 +160,7 @@ class Verifier:
         scores = np.full(len(tile_ids), -1.0)
         en = np.full((len(tile_ids), 2), np.nan)
         for i, tid in enumerate(np.asarray(tile_ids, np.int64)):
-            ref = self._reference(int(tid), float(grid.stride_m) / 2 + reach_m + work_mpp, work_mpp)
+            ref = self._reference(int(tid), float(grid.stride_m) / 2 + reach_m, tile_work_px)
             rfield, _ = orientation_field(ref.image, ref.valid, self.conf.blur_px)
             rfield, ref = _padded(rfield, ref, h, w)
             cell = ref.en_to_px(ref.anchor_en)[0]
@@ -168,28 +170,31 @@ class Verifier:
                 en[i] = ref.px_to_en(px)[0]
         return Verified(scores, en)
 
-    def _reference(self, tile_id: int, half_m: float, work_mpp: float) -> Reference:
-        """The tile and every tile overlapping the square ``half_m`` around its centre, mosaicked north-up
-        at ``work_mpp``; its anchor is the tile's centre."""
+    def _reference(self, tile_id: int, half_m: float, tile_px: int) -> Reference:
+        """The tile and every tile overlapping the square ``half_m`` around its centre, each at ``tile_px``
+        pixels, mosaicked north-up; its anchor is the tile's centre."""
         t = self.pack.tiles
         e, n = float(t.easting[tile_id]), float(t.northing[tile_id])
         b = t.bounds  # min_e, min_n, max_e, max_n
         near = np.flatnonzero((b[:, 2] > e - half_m) & (b[:, 0] < e + half_m)
                               & (b[:, 3] > n - half_m) & (b[:, 1] < n + half_m))
         ids = [tile_id] + [int(i) for i in near if int(i) != tile_id]
-        ref = reference_from_tiles([self._tile(i) for i in ids],
-                                   np.stack([t.easting[ids], t.northing[ids]], axis=1), float(self.pack.grid.gsd_m))
-        s = ref.m_per_px / work_mpp
-        if abs(s - 1) < 1e-6:
-            return ref
-        img, val = _resample(ref.image, ref.valid, s)
-        return Reference(img, val, ref.nw_en.copy(), ref.m_per_px / s, ref.anchor_en.copy())
+        return reference_from_tiles([self._tile(i, tile_px) for i in ids],
+                                    np.stack([t.easting[ids], t.northing[ids]], axis=1),
+                                    float(self.pack.grid.footprint_m) / tile_px, snap=True)
 
-    def _tile(self, tile_id: int) -> U8:
-        img = self._tiles.pop(tile_id, None)
+    def _tile(self, tile_id: int, px: int) -> U8:
+        """A tile image at ``px`` pixels (area-averaged; no-data stays black), through the cache."""
+        key = (tile_id, px)
+        img = self._tiles.pop(key, None)
         if img is None:
             img = np.asarray(self.pack.tile_images([tile_id])[0])
-        self._tiles[tile_id] = img
+            if img.shape[0] != px:
+                valid = (img[..., 0] | img[..., 1] | img[..., 2]) > 0
+                small = cv2.resize(img, (px, px), interpolation=cv2.INTER_AREA)
+                keep = cv2.resize(valid.astype(np.float32), (px, px), interpolation=cv2.INTER_AREA) > 0.99
+                img = np.where(keep[..., None], np.maximum(small, 1), 0).astype(np.uint8)
+        self._tiles[key] = img
         while len(self._tiles) > self.conf.cache_tiles:
             self._tiles.popitem(last=False)
         return img

@@ -1,0 +1,165 @@
+"""Spatial verification of the VLAD shortlist (runtime.vpr.verify) on real imagery: NAIP aerial photographs
+of one place in 2018 (the map) and 2020 (the views), 600 m tiles every 400 m at 5 m/px."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from mapbuild import build
+from runtime.cli import app
+from runtime.vpr.mosaic import reference_from_tiles
+from runtime.vpr.prepare import PreparedView
+from runtime.vpr.retrieval import Retriever
+from runtime.vpr.verify import Verification, VerifyConf, cell_correlation, orientation_field, rerank
+
+NAIP = "naip_multitemporal/m_4709963_se_14_1_{}.tif"
+TILE = {"stride_m": 400.0, "footprint_m": 600.0, "tile_px": 120}
+GSD = 5.0
+
+
+@pytest.fixture(scope="module")
+def pack_2018(shared_data: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("verify") / "naip2018.fpack"
+    build.run([shared_data / NAIP.format("20180716")], out, preset="rootsift-fast", tile_overrides=TILE, quiet=True)
+    return out
+
+
+@pytest.fixture(scope="module")
+def raster_2020(shared_data: Path) -> tuple[np.ndarray, tuple[float, ...]]:
+    import rasterio
+
+    with rasterio.open(shared_data / NAIP.format("20200831")) as ds:
+        return np.ascontiguousarray(np.moveaxis(ds.read([1, 2, 3]), 0, -1)), tuple(ds.transform)[:6]
+
+
+def _view(raster: tuple[np.ndarray, tuple[float, ...]], e: float, n: float, heading_deg: float) -> np.ndarray:
+    """A 600 m square of the raster centred on (e, n) whose image-up is ``heading_deg`` (a camera's view)."""
+    src, (a, _, c, _, e_, f) = raster
+    px, th = int(TILE["tile_px"]), math.radians(heading_deg)
+    right, up = np.array([math.cos(th), -math.sin(th)]), np.array([math.sin(th), math.cos(th)])
+    M = np.zeros((2, 3))
+    for k, (col, row) in enumerate(((1, 0), (0, 1))):
+        d = GSD * (col * right - row * up)
+        M[0, k], M[1, k] = d[0] / a, d[1] / e_
+    o = np.array([e, n]) + GSD * (-(px - 1) / 2 * right + (px - 1) / 2 * up)
+    M[0, 2], M[1, 2] = (o[0] - c) / a - 0.5, (o[1] - f) / e_ - 0.5
+    return np.asarray(cv2.warpAffine(src, M, (px, px), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP), np.uint8)
+
+
+def _places(pack: Retriever, n: int) -> list[tuple[float, float, float]]:
+    """``n`` (easting, northing, heading) spread over the map, off the tile grid, inside its interior."""
+    e0, n0, e1, n1 = pack.pack.bounds
+    rng = np.random.default_rng(7)
+    return [(float(rng.uniform(e0 + 450, e1 - 450)), float(rng.uniform(n0 + 450, n1 - 450)),
+             float(rng.uniform(0, 360))) for _ in range(n)]
+
+
+def test_orientation_field_is_blind_to_contrast_reversal_but_not_to_orientation(raster_2020: tuple) -> None:
+    """The doubled angle: an edge and its reversed-contrast self give the same field, a quarter turn of the
+    image turns the field's vector by a half turn (the sign flips)."""
+    img = raster_2020[0][200:320, 300:420]
+    valid = np.ones(img.shape[:2], bool)
+    f, m = orientation_field(img, valid, 1.0)
+    fr, _ = orientation_field(255 - img, valid, 1.0)
+    # equal up to the grey level's rounding of 255 - img
+    assert np.corrcoef(f.ravel(), fr.ravel())[0, 1] > 0.999
+    f90, _ = orientation_field(np.ascontiguousarray(np.rot90(img)), valid, 1.0)
+    inner = np.rot90(m)[3:-3, 3:-3]
+    a, b = f90[3:-3, 3:-3][inner], -np.rot90(f)[3:-3, 3:-3][inner]
+    assert np.corrcoef(a.ravel(), b.ravel())[0, 1] > 0.95
+    hole = valid.copy()
+    hole[40:60, 40:60] = False
+    _, mh = orientation_field(img, hole, 1.0)
+    assert not mh[38:62, 38:62].any()  # the edge of the data is not an edge of the ground
+
+
+def test_the_right_cell_wins_and_gives_the_position_across_years(pack_2018: Path, raster_2020: tuple) -> None:
+    """A 2020 view against the 2018 map around it: the cell holding the view's centre correlates best of
+    it and its neighbours, and the peak puts the centre within a few pixels of where it is."""
+    r = Retriever.from_pack(pack_2018)
+    pack, t = r.pack, r.pack.tiles
+    wins = close = 0
+    places = _places(r, 10)
+    for e, n, _ in places:
+        img = _view(raster_2020, e, n, 0.0)
+        vf, vm = orientation_field(img, np.ones(img.shape[:2], bool), 1.0)
+        home = int(pack.nearest_tiles(e, n, 1)[0])
+        scores = {}
+        for tid in pack.nearest_tiles(float(t.easting[home]), float(t.northing[home]), 9):
+            ids = [int(tid)] + [int(i) for i in pack.tiles_within(t.easting[tid], t.northing[tid], 800.0) if i != tid]
+            ref = reference_from_tiles(list(pack.tile_images(ids)), np.c_[t.easting[ids], t.northing[ids]], GSD)
+            rf, _ = orientation_field(ref.image, ref.valid, 1.0)
+            s, px = cell_correlation(vf, vm, rf, np.array([59.5, 59.5]), ref.en_to_px(ref.anchor_en)[0], 40.0)
+            scores[int(tid)] = (s, ref.px_to_en(px)[0])
+        best = max(scores, key=lambda k: scores[k][0])
+        wins += best == home
+        close += bool(np.hypot(*(scores[home][1] - [e, n])) <= 3 * GSD)
+    assert wins >= 0.7 * len(places) and close >= 0.7 * len(places)
+
+
+def test_verification_lifts_recall_across_years(pack_2018: Path, raster_2020: tuple) -> None:
+    """2020 views, rotated by a known heading, against the 2018 map: the verified ranking finds a tile within
+    300 m at rank 1 more often than VLAD alone, and on most views."""
+    plain = Retriever.from_pack(pack_2018, verify=VerifyConf(method=Verification.NONE))
+    checked = Retriever.from_pack(pack_2018)
+    places = _places(checked, 24)
+    hits = {"vlad": 0, "verified": 0}
+    for e, n, h in places:
+        img = _view(raster_2020, e, n, h)
+        for name, r in (("vlad", plain), ("verified", checked)):
+            res = r.query(img, heading_deg=h, k=5)
+            assert len(res.tile_ids) == 5
+            assert (res.verified is None) == (name == "vlad")
+            hits[name] += bool(np.hypot(*(res.en_map[0] - [e, n])) <= 300.0)
+    assert hits["verified"] > hits["vlad"]
+    assert hits["verified"] >= 0.75 * len(places)
+
+
+def test_no_heading_or_no_verification_keeps_the_vlad_order(pack_2018: Path, raster_2020: tuple) -> None:
+    r = Retriever.from_pack(pack_2018)
+    e, n, _ = _places(r, 1)[0]
+    img = _view(raster_2020, e, n, 0.0)
+    res = r.query(img, k=5)  # heading unknown: the headings are searched, nothing is verified
+    assert res.verified is None
+    assert np.all(np.diff(res.scores) <= 1e-6)
+
+
+def test_rerank_orders_by_correlation_and_breaks_ties_by_vlad() -> None:
+    vlad = np.array([0.9, 0.8, 0.7, 0.6])
+    corr = np.array([0.1, 0.5, 0.5, -1.0])
+    order = rerank(vlad, corr, VerifyConf(vlad_weight=1.0))
+    assert list(order) == [1, 2, 0, 3]
+    assert list(rerank(vlad, np.zeros(4), VerifyConf())) == [0, 1, 2, 3]
+    # a heavy VLAD weight gives the VLAD order back
+    assert list(rerank(vlad, corr, VerifyConf(vlad_weight=100.0))) == [0, 1, 2, 3]
+
+
+def test_a_view_with_little_ground_is_not_verified(pack_2018: Path) -> None:
+    from runtime.vpr.verify import Verifier
+
+    v = Verifier(Retriever.from_pack(pack_2018).pack, VerifyConf())
+    img = np.zeros((120, 120, 3), np.uint8)
+    valid = np.zeros((120, 120), bool)
+    valid[:10] = True
+    view = PreparedView(img, valid, GSD, np.zeros(2), 0.0)
+    assert v.verify(view, np.array([0, 1])) is None
+
+
+def test_foundloc_query_reports_the_verified_ranking(pack_2018: Path, raster_2020: tuple, tmp_path: Path) -> None:
+    r = Retriever.from_pack(pack_2018)
+    e, n, h = _places(r, 2)[1]
+    path = tmp_path / "view.png"
+    cv2.imwrite(str(path), cv2.cvtColor(_view(raster_2020, e, n, h), cv2.COLOR_RGB2BGR))
+    res = CliRunner().invoke(app, ["query", "--pack", str(pack_2018), str(path), "--heading", str(h), "-k", "3"])
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout)
+    assert out["verified"] is True and len(out["results"]) == 3
+    assert all("verify_score" in row and "nadir_easting" in row for row in out["results"])
+    assert [row["rank"] for row in out["results"]] == [1, 2, 3]
