@@ -170,6 +170,24 @@ def test_extractor_bf16_matches_fp32_and_drops_later_blocks() -> None:
     assert f32.positions.shape == (80, 2)
 
 
+def test_auto_precision_is_bf16_only_where_this_cpu_packs_bf16() -> None:
+    """``auto`` follows what oneDNN can do here, probed on this machine: bf16 where it packs bf16 weights,
+    fp32 where bf16 would be emulated; the identity records what actually ran."""
+    from runtime.features.extractor import resolve_precision
+    from runtime.features.packed import packed_available
+    from runtime.vpr.conf import PRESETS
+
+    native = packed_available(torch.bfloat16)
+    assert resolve_precision(Precision.AUTO) is (Precision.BF16 if native else Precision.FP32)
+    assert resolve_precision(Precision.FP32) is Precision.FP32 and resolve_precision(Precision.BF16) is Precision.BF16
+    conf = ExtractorConf(backend=Backend.DINO_V1, layer=1, facet=Facet.KEY, input_hw=(32, 40), precision=Precision.AUTO)
+    ex = ViTExtractor(conf, random_vit(V1, seed=3), weights_sha256="x")
+    assert ex.dtype == (torch.bfloat16 if native else torch.float32)
+    assert ex.identity["precision"] == ex.precision.value != "auto"
+    dino = [n for n, p in PRESETS.items() if p["extractor"].get("backend") is not Backend.ROOTSIFT]
+    assert dino and all(PRESETS[n]["extractor"]["precision"] is Precision.AUTO for n in dino)
+
+
 def test_compiled_extractor_matches_eager_and_falls_back_on_failure(monkeypatch: pytest.MonkeyPatch) -> None:
     img = (np.random.default_rng(1).random((40, 52, 3)) * 255).astype(np.uint8)
     base = ExtractorConf(backend=Backend.DINO_V1, layer=1, facet=Facet.KEY, input_hw=(32, 40))

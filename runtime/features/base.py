@@ -38,6 +38,9 @@ class Backend(enum.Enum):
 class Precision(enum.Enum):
     FP32 = "fp32"
     BF16 = "bf16"
+    # bf16 where this CPU runs oneDNN's bf16 kernels, else fp32 (runtime.features.extractor.resolve_precision):
+    # emulated bf16 ran 3-5x slower than fp32 on an AVX2-only CPU
+    AUTO = "auto"
 
 
 class Facet(enum.Enum):

@@ -50,6 +50,17 @@ F32 = NDArray[np.float32]
 U8 = NDArray[np.uint8]
 
 
+def resolve_precision(precision: Precision) -> Precision:
+    """The arithmetic a ViT runs in: ``AUTO`` is bf16 where oneDNN packs bf16 weights on this CPU (AVX-512
+    BW/VL/DQ, AVX-NE-CONVERT, AMX: :func:`runtime.features.packed.packed_available`), else fp32. Measured on
+    a 2-core AVX2-only EPYC, emulated bf16 ran 3-5x slower than fp32 (``bench/vpr.py --quick``)."""
+    if precision is not Precision.AUTO:
+        return precision
+    from runtime.features.packed import packed_available
+
+    return Precision.BF16 if packed_available(torch.bfloat16) else Precision.FP32
+
+
 class ViTExtractor:
     """Facet ``conf.facet`` of block ``conf.layer`` of a DINO ViT, CLS dropped, as (patches, C) float32.
 
@@ -74,7 +85,8 @@ class ViTExtractor:
             )
         self.model.set_stride(conf.stride)
         self.weights_sha256 = weights_sha256
-        self._dtype = torch.bfloat16 if conf.precision is Precision.BF16 else torch.float32
+        self.precision = resolve_precision(conf.precision)
+        self._dtype = torch.bfloat16 if self.precision is Precision.BF16 else torch.float32
         # Cast once; blocks past the layer are never run, so drop them to save memory and load time.
         self.model.blocks = self.model.blocks[: conf.layer + 1]
         self.model.to(self._dtype)
@@ -109,7 +121,7 @@ class ViTExtractor:
             "input_hw": list(self.conf.input_hw),
             "normalisation": {"mean": list(self.conf.mean), "std": list(self.conf.std)},
             "stride": self.model.stride,
-            "precision": self.conf.precision.value,
+            "precision": self.precision.value,
             "dim": self.dim,
         }
 

@@ -46,7 +46,7 @@ def shared_extractor(conf: ExtractorConf) -> Extractor:
 
 def int8_extractor(extractor: ViTExtractor) -> ViTExtractor:
     """A copy of an fp32 ViT extractor with its linear layers dynamically quantised to int8."""
-    if extractor.conf.precision is not Precision.FP32:
+    if extractor.precision is not Precision.FP32:
         raise ConfigError("precision", "int8 quantisation starts from the fp32 model")
     from torch.ao.quantization import default_dynamic_qconfig, quantize_dynamic
 
