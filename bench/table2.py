@@ -131,7 +131,7 @@ def ensure_map(work: Path, map_path: Path | None, size_m: float) -> Path:
 
 
 def run_column(column: str, ortho: Path, pack: Path, work: Path, duration_s: float, seeds: int,
-               quick: bool = False, hard: bool = False) -> dict[str, list[np.ndarray]]:
+               quick: bool = False, hard: bool = False, tag: str = "") -> dict[str, list[np.ndarray]]:
     from mapbuild.simulate import run as simulate
     from runtime.commands.eval import evaluate_run
     from runtime.commands.run import build_conf
@@ -146,7 +146,7 @@ def run_column(column: str, ortho: Path, pack: Path, work: Path, duration_s: flo
             conf = hard_conditions(column, duration_s, seed, quick) if hard else conditions(column, duration_s,
                                                                                            seed, quick)
             simulate(conf, ortho, fl)
-        full_out = work / "runs" / fl.name / "full+reg"
+        full_out = work / "runs" / (fl.name + tag) / "full+reg"
         t0 = time.perf_counter()
         doc = run_pipeline(build_conf(Baseline.FULL, sync_vpr=True), RunInputs(pack, fl, full_out))
         RTF.append(float(doc["real_time_factor"]))
@@ -221,6 +221,16 @@ def summary(results: dict[str, dict[str, list[np.ndarray]]]) -> dict[str, Any]:
     return out
 
 
+def describe_vpr(preset: str) -> str:
+    """The VPR of the packs, for the table titles."""
+    from runtime.vpr.conf import resolve_vpr
+
+    e = resolve_vpr(preset).extractor
+    if e.backend.value == "rootsift":
+        return f"weights-free RootSIFT VPR (`{preset}`)"
+    return f"`{preset}` VPR ({e.arch}, layer {e.layer}, {e.facet.value} facet, {e.input_hw[0]} px)"
+
+
 def main(argv: list[str] | None = None) -> int:
     from runtime.features.tuning import tune_process
 
@@ -237,6 +247,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=None)
     ap.add_argument("--duration", type=float, default=None, help="seconds per flight (default 60, --quick 60)")
     ap.add_argument("--columns", default=None, help="comma-separated columns of the set(s) to run")
+    ap.add_argument("--preset", default=None, help="VPR preset of the packs (default: the product's default)")
+    ap.add_argument("--weights", type=Path, default=None, help="checkpoint for a DINO preset (a local file)")
     ap.add_argument("--camera-24hz", action="store_true", help="24 Hz 640x512 camera (slow to render); the "
                                                               "hard set then flies 640x512 at 20 Hz")
     a = ap.parse_args(argv)
@@ -245,7 +257,17 @@ def main(argv: list[str] | None = None) -> int:
     small_camera = not a.camera_24hz
     a.work = a.work or REPO / "build" / ("table2-quick" if a.quick else "table2")
     a.work.mkdir(parents=True, exist_ok=True)
-    from mapbuild.build import run as build
+    from mapbuild.build import run as mapbuild_run
+    from runtime.vpr.conf import DEFAULT_PRESET
+
+    preset = a.preset or DEFAULT_PRESET
+    tag = "" if preset == DEFAULT_PRESET else f"-{preset}"
+    vpr_overrides = {"extractor": {"weights": str(a.weights.resolve())}} if a.weights else None
+    vpr_name = describe_vpr(preset)
+
+    def build(sources: list[Path], out: Path, **kw: Any) -> Path:
+        out = out.with_name(out.stem + tag + out.suffix)
+        return Path(mapbuild_run(sources, out, preset=preset, vpr_overrides=vpr_overrides, **kw))
 
     t0 = time.perf_counter()
     texts, js = [], {}
@@ -256,10 +278,10 @@ def main(argv: list[str] | None = None) -> int:
         results = {}
         for c in [c for c in COLUMNS if wanted is None or c in wanted]:
             print(f"column {c} ...", flush=True)
-            results[c] = run_column(c, ortho, pack, a.work, duration, seeds, small_camera)
+            results[c] = run_column(c, ortho, pack, a.work, duration, seeds, small_camera, tag=tag)
         cam = "10 Hz 320x256" if small_camera else "24 Hz 640x512"
         texts.append(report(results, f"Table II, current set (simulated, industrial IMU with an accelerometer "
-                                     f"calibration, weights-free RootSIFT VPR; {seeds} flight(s) x "
+                                     f"calibration, {vpr_name}; {seeds} flight(s) x "
                                      f"{duration:.0f} s per column, {cam} camera; ATE in metres from each "
                                      f"method's first fix)", duration))
         js["current"] = summary(results)
@@ -274,11 +296,12 @@ def main(argv: list[str] | None = None) -> int:
             if mapped not in packs:
                 packs[mapped] = build([mapped], a.work / f"{mapped.stem}.fpack", tile_preset="quick", quiet=True)
             print(f"hard column {c} ...", flush=True)
-            results[c] = run_column(c, flown, packs[mapped], a.work, duration, seeds, small_camera, hard=True)
+            results[c] = run_column(c, flown, packs[mapped], a.work, duration, seeds, small_camera, hard=True,
+                                    tag=tag)
         cam = "20 Hz 320x256" if small_camera else "20 Hz 640x512"
         texts.append(report(results, f"Table II, hard set (consumer IMU without calibration, {cam} camera with "
                                      f"radial distortion on a tilted mount, 6-10 m/s wind, 70-95 m; packs from "
-                                     f"maps with 15 % holes; weights-free RootSIFT VPR; {seeds} flight(s) x "
+                                     f"maps with 15 % holes; {vpr_name}; {seeds} flight(s) x "
                                      f"{duration:.0f} s per column; ATE in metres from each method's first fix)",
                             duration))
         js["hard"] = summary(results)
