@@ -64,6 +64,10 @@ class VerifyConf:
     # downsampled with the view), which bounds the cost per candidate
     max_view_px: int = 128
     min_valid: float = 0.2  # views with less valid ground than this are not verified (VLAD order kept)
+    # heading errors tried (the view turned about its nadir point, the best kept). Measured on 108 NAIP
+    # views, R@1 at a heading error of 0 / 5 / 10 deg: one angle 0.86 / 0.86 / 0.65, these three
+    # 0.85 / 0.87 / 0.82 (VLAD alone 0.50 / 0.46 / 0.43); a compass errs by that much near motors
+    angles_deg: tuple[float, ...] = (-8.0, 0.0, 8.0)
     cache_tiles: int = 512  # decoded tile images kept between queries (consecutive keyframes overlap)
 
 
@@ -149,22 +153,24 @@ class Verifier:
         tile_work_px = max(8, min(int(grid.tile_px), round(self.conf.max_view_px * grid.footprint_m / side_m)))
         work_mpp = float(grid.footprint_m) / tile_work_px
         vimg, vvalid = _resample(view.image, view.valid, view_mpp / work_mpp)
-        vfield, vmask = orientation_field(vimg, vvalid, self.conf.blur_px)
-        if vmask.sum() < 16:
-            return None
-        h, w = vmask.shape
+        h, w = vvalid.shape
         off = np.asarray(view.centre_offset_en_m, float)
         nadir = np.array([(w - 1) / 2 - off[0] / work_mpp, (h - 1) / 2 + off[1] / work_mpp])
+        fields = [orientation_field(*_turned(vimg, vvalid, nadir, a), self.conf.blur_px) for a in self.conf.angles_deg]
+        if fields[0][1].sum() < 16:
+            return None
         # the map a placement can see: the cell, widened by the view's reach from its nadir point
         reach_m = float(np.max(np.abs(np.r_[nadir, w - 1 - nadir[0], h - 1 - nadir[1]]))) * work_mpp
         scores = np.full(len(tile_ids), -1.0)
         en = np.full((len(tile_ids), 2), np.nan)
+        half_px = float(grid.stride_m) / 2 / work_mpp
         for i, tid in enumerate(np.asarray(tile_ids, np.int64)):
             ref = self._reference(int(tid), float(grid.stride_m) / 2 + reach_m, tile_work_px)
             rfield, _ = orientation_field(ref.image, ref.valid, self.conf.blur_px)
             rfield, ref = _padded(rfield, ref, h, w)
             cell = ref.en_to_px(ref.anchor_en)[0]
-            s, px = cell_correlation(vfield, vmask, rfield, nadir, cell, float(grid.stride_m) / 2 / work_mpp)
+            s, px = max((cell_correlation(vf, vm, rfield, nadir, cell, half_px) for vf, vm in fields),
+                        key=lambda r: r[0])
             scores[i] = s
             if np.isfinite(px).all():
                 en[i] = ref.px_to_en(px)[0]
@@ -207,6 +213,18 @@ def _resample(image: U8, valid: Mask, s: float) -> tuple[U8, Mask]:
     interp = cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
     img = np.asarray(cv2.resize(image, None, fx=s, fy=s, interpolation=interp), np.uint8)
     val = cv2.resize(np.asarray(valid, np.float32), (img.shape[1], img.shape[0]), interpolation=cv2.INTER_AREA) > 0.99
+    return img, val
+
+
+def _turned(image: U8, valid: Mask, centre: F64, angle_deg: float) -> tuple[U8, Mask]:
+    """The view turned by ``angle_deg`` (clockwise on screen, i.e. as if the heading were that much larger)
+    about ``centre`` (its nadir pixel, which stays put)."""
+    if angle_deg == 0.0:
+        return image, valid
+    M = cv2.getRotationMatrix2D((float(centre[0]), float(centre[1])), -angle_deg, 1.0)
+    size = (image.shape[1], image.shape[0])
+    img = np.asarray(cv2.warpAffine(image, M, size, flags=cv2.INTER_LINEAR), np.uint8)
+    val = cv2.warpAffine(np.asarray(valid, np.uint8), M, size, flags=cv2.INTER_NEAREST) > 0
     return img, val
 
 
