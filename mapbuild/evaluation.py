@@ -19,6 +19,7 @@ from runtime.errors import ConfigError
 from runtime.vpr.metrics import recall_at_n, selective_ordered_recall, top1_distance_m
 from runtime.vpr.query import query_image, read_rgb
 from runtime.vpr.retrieval import Retriever
+from runtime.vpr.verify import VerifyConf
 
 
 def _float(row: dict[str, str], key: str) -> float | None:
@@ -27,10 +28,12 @@ def _float(row: dict[str, str], key: str) -> float | None:
 
 
 def evaluate(
-    pack: Path, queries: Path, *, camera: Path | None = None, threshold_m: float | None = None, k: int = 10
+    pack: Path, queries: Path, *, camera: Path | None = None, threshold_m: float | None = None, k: int = 10,
+    verify: VerifyConf | None = None,
 ) -> dict[str, Any]:
     """Recall@1/5/10, Top-3@5, median top-1 distance and per-query latency of ``pack`` on the images of
-    the ``queries`` CSV; a retrieval is correct within ``threshold_m`` (default: half the pack's stride)."""
+    the ``queries`` CSV; a retrieval is correct within ``threshold_m`` (default: half the pack's stride).
+    ``verify`` configures the spatial verification of rows with a heading (default: the product's)."""
     if not queries.is_file():
         raise ConfigError("queries", f"{queries} not found")
     with queries.open(newline="") as f:
@@ -39,7 +42,7 @@ def evaluate(
     if not rows or not need <= set(rows[0]):
         raise ConfigError("queries", f"{queries}: needs columns {sorted(need)} (and optionally heading, agl)")
     cam = PinholeRadTan.from_yaml(camera) if camera is not None else None
-    r = Retriever.from_pack(pack)
+    r = Retriever.from_pack(pack, verify=verify)
     thr = threshold_m if threshold_m is not None else r.pack.grid.stride_m / 2.0
     t_en = r.pack.tiles.en if hasattr(r.pack.tiles, "en") else None
     retrieved, ids_all, truth, per = [], [], [], []
