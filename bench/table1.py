@@ -63,15 +63,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--work", type=Path, default=REPO / "build" / "table2-quick", help="bench/table2.py's --work")
     ap.add_argument("--shared", type=Path, default=REPO.parent / "shared" / "data")
     ap.add_argument("--presets", default=DEFAULT_PRESET, help="comma-separated presets whose packs table2 built")
-    ap.add_argument("--every-s", type=float, default=2.0)
+    ap.add_argument("--every-s", type=float, default=None, help="seconds between queries [2, --quick 4]")
+    ap.add_argument("--quick", action="store_true", help="a query every 4 s")
     ap.add_argument("--radius-m", type=float, default=30.0)
     a = ap.parse_args(argv)
+    a.every_s = a.every_s or (4.0 if a.quick else 2.0)
     maps = table2.ensure_hard_maps(a.work, a.shared)
     rows: list[dict[str, Any]] = []
     for column in table2.HARD_COLUMNS:
         flight = a.work / "flights" / f"hard-{column}-s0"
         if not (flight / "mav0").is_dir():
-            print(f"  {column}: no flight in {a.work}/flights (run bench/table2.py --set hard first)", file=sys.stderr)
+            print(f"  {column}: no flight in {a.work}/flights (run bench/table2.py --set hard first)")
             continue
         with tempfile.TemporaryDirectory() as tmp:
             queries = Path(tmp) / "queries.csv"
