@@ -180,13 +180,17 @@ def test_bag_streamed_equals_the_flight(world: dict[str, Path], full_run: tuple[
     # equal, the rest within 0.34 m, below the registration's own noise floor)
     d = np.linalg.norm(got.en - ref.en, axis=1)
     assert np.median(d) < 1e-3 and d.max() < 0.5, (np.mean(d < 1e-3), d.max())
-    # the same keyframes retrieve the same best tiles with the same scores to 1e-2 (Range is float32 in a
-    # bag, so the orthorectified view differs in the last bits and near-equal candidates may swap ranks;
-    # measured up to 9e-3)
+    # the same keyframes retrieve the same best tiles with the same VLAD scores to 1e-2, and nearly the same
+    # candidates. Range is float32 in a bag, so the orthorectified view differs in the last bits: near-equal
+    # candidates may swap ranks (VLAD scores measured within 9e-3), and spatial verification, which keeps
+    # the best top_k of a longer shortlist, may trade the last of them for one just outside
     ra, rb = (np.loadtxt(d / "retrievals.csv", delimiter=",", skiprows=1) for d in (out, full_run[0]))
     np.testing.assert_array_equal(ra[:, :2], rb[:, :2])
     np.testing.assert_array_equal(ra[ra[:, 1] == 0, 2], rb[rb[:, 1] == 0, 2])
-    np.testing.assert_allclose(ra[:, 3], rb[:, 3], atol=1e-2)
+    np.testing.assert_allclose(ra[ra[:, 1] == 0, 3], rb[rb[:, 1] == 0, 3], atol=1e-2)
+    for key in np.unique(ra[:, 0]):
+        ta, tb = (set(r[r[:, 0] == key, 2].tolist()) for r in (ra, rb))
+        assert len(ta & tb) >= 0.8 * len(tb), (key, sorted(ta ^ tb))
     assert doc["source"]["kind"] == "bag" and not (out / "flight").exists()  # streamed, not converted
     # the NavSatFix truth went to OUT/truth (never to the localizer), which eval scores against
     assert doc["flight"]["path"] == str(out / pl.TRUTH_DIR)
