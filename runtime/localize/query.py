@@ -141,7 +141,6 @@ def make_query(pack: Any, flight: Any, conf: PipelineConf | RunConf) -> Callable
     """
     from runtime.vpr.large import RegionSearch
     from runtime.vpr.retrieval import Retriever
-    from runtime.vpr.verify import rerank
 
     vpr = conf.vpr if isinstance(conf, RunConf) else VprRunConf()
     conf = conf.pipeline if isinstance(conf, RunConf) else conf
@@ -163,15 +162,12 @@ def make_query(pack: Any, flight: Any, conf: PipelineConf | RunConf) -> Callable
         yaws, source = _headings(job, convergence, n_rot)
         views = _views(retriever, job, yaws, flight.camera)
         desc = retriever.describe(list(views))
-        verify = len(views) == 1 and retriever.verifier.available  # a known heading (not a heading search)
-        k = max(conf.top_k, retriever.verifier.conf.top_k) if verify else conf.top_k
+        known = len(views) == 1  # a heading was given (not a heading search): the shortlist is verified
         # the whole map unless the prior's region answers
-        found: RegionResult = region.search(desc, k, job.prior)
+        found: RegionResult = region.search(desc, retriever.shortlist(conf.top_k, known), job.prior)
         best, tid, sc = found.row, found.ids, found.scores.astype(float)
-        checked = retriever.verifier.verify(views[best], tid) if verify else None
-        order = np.arange(min(conf.top_k, len(tid))) if checked is None else rerank(sc, checked.scores,
-                                                                                   retriever.verifier.conf)
-        tid, sc = tid[order[: conf.top_k]], sc[order[: conf.top_k]]
+        if known:
+            tid, sc, _ = retriever.verified(views[best], tid, sc, conf.top_k)
         en = np.stack([pack.tiles.easting[tid], pack.tiles.northing[tid]], axis=1).astype(float)
         reg = _register(pack, views[best], tid, en, sc, conf) if use_reg and job.agl_m else None
         return QueryResult(tid, sc, en, source, yaws[best], job.agl_m, found.record(), reg)

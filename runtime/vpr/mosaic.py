@@ -62,7 +62,7 @@ def reference_from_tiles(images: Sequence[U8], centres_en: ArrayLike, m_per_px: 
     out = np.zeros((h, w, 3), np.uint8)
     valid = np.zeros((h, w), bool)
     for i, im in enumerate(images):
-        v: Mask = np.asarray(valids[i], bool) if valids is not None else _nonblack(im)
+        v: Mask = np.asarray(valids[i], bool) if valids is not None else data_mask(im)
         dx, dy = (nw[i, 0] - e0) / m_per_px, (n0 - nw[i, 1]) / m_per_px
         ix, iy = int(round(dx)), int(round(dy))
         if snap or (abs(dx - ix) < 1e-3 and abs(dy - iy) < 1e-3):
@@ -80,7 +80,7 @@ def reference_from_tiles(images: Sequence[U8], centres_en: ArrayLike, m_per_px: 
     return Reference(out, valid, np.array([e0, n0]), float(m_per_px), cen[0].copy())
 
 
-def _nonblack(im: U8) -> Mask:
+def data_mask(im: U8) -> Mask:
     """Pixels with data: no-data is stored black (all three bands zero)."""
     return np.asarray((im[..., 0] | im[..., 1] | im[..., 2]) > 0, bool)
 
@@ -94,4 +94,4 @@ def downsample_reference(ref: Reference, m_per_px: float) -> Reference:
     return Reference(img, val, ref.nw_en.copy(), float(m_per_px), ref.anchor_en.copy())
 
 
-__all__ = ["Reference", "downsample_reference", "reference_from_tiles"]
+__all__ = ["Reference", "data_mask", "downsample_reference", "reference_from_tiles"]

@@ -240,23 +240,36 @@ class Retriever:
         t1 = time.perf_counter()
         desc = self.describe(list(views))
         t2 = time.perf_counter()
-        verify = known and self.verifier.available
-        ids, scores = self.search(desc, max(k, self.verifier.conf.top_k) if verify else k)
+        ids, scores = self.search(desc, self.shortlist(k, known))
         t3 = time.perf_counter()
         best = int(np.argmax(scores[:, 0]))
         keep = ids[best] >= 0
         tid, sc = ids[best][keep], scores[best][keep]
-        checked = self.verifier.verify(views[best], tid) if verify else None
-        order = np.arange(min(k, len(tid))) if checked is None else rerank(sc, checked.scores, self.verifier.conf)[:k]
-        tid, sc = tid[order], sc[order]
-        if checked is not None:
-            checked = Verified(checked.scores[order], checked.en_map[order])
+        tid, sc, checked = self.verified(views[best], tid, sc, k) if known else (tid[:k], sc[:k], None)
         t4 = time.perf_counter()
         t = self.pack.tiles
         en = np.stack([t.easting[tid], t.northing[tid]], axis=1).astype(float)
         ll = np.stack([t.lon[tid], t.lat[tid]], axis=1).astype(float)
         secs = {"prepare": t1 - t0, "describe": t2 - t1, "search": t3 - t2, "verify": t4 - t3}
         return QueryResult(tid, sc, en, ll, views[best].heading_deg, views[best], secs, checked)
+
+
+    def shortlist(self, k: int, heading_known: bool) -> int:
+        """How many VLAD candidates to search for ``k`` answers: spatial verification, which runs only with
+        a known heading, re-ranks a longer list."""
+        return max(k, self.verifier.conf.top_k) if heading_known and self.verifier.available else k
+
+    def verified(
+        self, view: PreparedView, tile_ids: NDArray[np.int64], scores: Any, k: int
+    ) -> tuple[NDArray[np.int64], Any, Verified | None]:
+        """The best ``k`` of a VLAD shortlist (ids and their VLAD scores, best first), re-ranked by spatial
+        verification of ``view`` (:mod:`runtime.vpr.verify`) with its result in the same order; the VLAD
+        order and None when verification does not run."""
+        checked = self.verifier.verify(view, tile_ids)
+        if checked is None:
+            return tile_ids[:k], scores[:k], None
+        order = rerank(np.asarray(scores, float), checked.scores, self.verifier.conf)[:k]
+        return tile_ids[order], scores[order], Verified(checked.scores[order], checked.en_map[order])
 
 
 def check_pack_extractor(pack: Any, identity: dict[str, Any]) -> None:

@@ -38,7 +38,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from runtime.vpr.mosaic import Reference, reference_from_tiles
+from runtime.vpr.mosaic import Reference, data_mask, reference_from_tiles
 from runtime.vpr.prepare import PreparedView
 
 F32 = NDArray[np.float32]
@@ -166,14 +166,14 @@ class Verifier:
         half_px = float(grid.stride_m) / 2 / work_mpp
         for i, tid in enumerate(np.asarray(tile_ids, np.int64)):
             ref = self._reference(int(tid), float(grid.stride_m) / 2 + reach_m, tile_work_px)
-            rfield, _ = orientation_field(ref.image, ref.valid, self.conf.blur_px)
-            rfield, ref = _padded(rfield, ref, h, w)
-            cell = ref.en_to_px(ref.anchor_en)[0]
+            rfield = _padded(orientation_field(ref.image, ref.valid, self.conf.blur_px)[0], h, w)
+            pad = np.array([w, h], float)
+            cell = ref.en_to_px(ref.anchor_en)[0] + pad
             s, px = max((cell_correlation(vf, vm, rfield, nadir, cell, half_px) for vf, vm in fields),
                         key=lambda r: r[0])
             scores[i] = s
             if np.isfinite(px).all():
-                en[i] = ref.px_to_en(px)[0]
+                en[i] = ref.px_to_en(px - pad)[0]
         return Verified(scores, en)
 
     def _reference(self, tile_id: int, half_m: float, tile_px: int) -> Reference:
@@ -196,9 +196,9 @@ class Verifier:
         if img is None:
             img = np.asarray(self.pack.tile_images([tile_id])[0])
             if img.shape[0] != px:
-                valid = (img[..., 0] | img[..., 1] | img[..., 2]) > 0
                 small = cv2.resize(img, (px, px), interpolation=cv2.INTER_AREA)
-                keep = cv2.resize(valid.astype(np.float32), (px, px), interpolation=cv2.INTER_AREA) > 0.99
+                keep = cv2.resize(data_mask(img).astype(np.float32), (px, px), interpolation=cv2.INTER_AREA) > 0.99
+                # valid pixels must not turn black (black is no-data): lift them to at least 1
                 img = np.where(keep[..., None], np.maximum(small, 1), 0).astype(np.uint8)
         self._tiles[key] = img
         while len(self._tiles) > self.conf.cache_tiles:
@@ -228,15 +228,11 @@ def _turned(image: U8, valid: Mask, centre: F64, angle_deg: float) -> tuple[U8, 
     return img, val
 
 
-def _padded(field: F32, ref: Reference, h: int, w: int) -> tuple[F32, Reference]:
-    """The reference field zero-padded by the view's size on every side, so placements that leave the
-    mapped area are scored (on their overlap) instead of skipped; zero means 'no map here'."""
-    out = cv2.copyMakeBorder(field, h, h, w, w, cv2.BORDER_CONSTANT, value=(0.0, 0.0))
-    nw = ref.nw_en + np.array([-w * ref.m_per_px, h * ref.m_per_px])
-    valid = np.zeros(out.shape[:2], bool)
-    valid[h: h + ref.valid.shape[0], w: w + ref.valid.shape[1]] = ref.valid
-    return np.asarray(out, np.float32), Reference(np.zeros((1, 1, 3), np.uint8), valid, nw, ref.m_per_px,
-                                                  ref.anchor_en.copy())
+def _padded(field: F32, h: int, w: int) -> F32:
+    """The reference field zero-padded by the view's size (``h`` rows, ``w`` columns) on every side, so
+    placements that leave the mapped area are scored (on their overlap) instead of skipped; zero means 'no
+    map here'. Padded pixel ``p`` is reference pixel ``p - (w, h)``."""
+    return np.asarray(cv2.copyMakeBorder(field, h, h, w, w, cv2.BORDER_CONSTANT, value=(0.0, 0.0)), np.float32)
 
 
 __all__ = ["Verification", "Verified", "Verifier", "VerifyConf", "cell_correlation", "orientation_field", "rerank"]
