@@ -163,3 +163,14 @@ def test_foundloc_query_reports_the_verified_ranking(pack_2018: Path, raster_202
     assert out["verified"] is True and len(out["results"]) == 3
     assert all("verify_score" in row and "nadir_easting" in row for row in out["results"])
     assert [row["rank"] for row in out["results"]] == [1, 2, 3]
+
+
+@pytest.mark.parametrize(("setting", "value"), [("top_k", 0), ("angles_deg", []), ("vlad_weight", -1.0),
+                                                ("max_view_px", 4)])
+def test_unusable_verification_settings_are_refused_by_name(setting: str, value: object) -> None:
+    from runtime.errors import ConfigError
+    from runtime.localize.conf import resolve_run_conf
+
+    with pytest.raises(ConfigError) as err:
+        resolve_run_conf({"vpr": {"verify": {setting: value}}})
+    assert f"vpr.verify.{setting}" in str(err.value)

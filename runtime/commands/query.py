@@ -67,6 +67,9 @@ def query(
     precision: Annotated[Precision | None, typer.Option("--precision", help="ViT arithmetic: fp32 or bf16.")] = None,
     onnx: OnnxOpt = None,
 ) -> None:
-    """Retrieve the map tiles that look most like IMAGE (top-k, best first) and print them as JSON."""
+    """Retrieve the map tiles that look most like IMAGE (top-k, best first) and print them as JSON.
+
+    With --heading, the VLAD shortlist is re-ranked by spatial verification against the pack's tile images
+    (JSON: verified, verify_score, nadir_easting/northing)."""
     res = run_query(pack, image, heading=heading, agl=agl, camera=camera, k=k, precision=precision, onnx=onnx)
     typer.echo(json.dumps(res, indent=2))

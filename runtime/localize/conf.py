@@ -24,6 +24,7 @@ from runtime.vio.conf import PRESETS as VIO_PRESETS
 from runtime.vio.conf import VioConf
 from runtime.vpr.large import RegionConf
 from runtime.vpr.verify import VerifyConf
+from runtime.vpr.verify import check_conf as check_verify_conf
 
 
 @dataclass(frozen=True)
@@ -145,6 +146,7 @@ def check_run_conf(conf: RunConf) -> None:
         raise ConfigError("pipeline.max_frames", f"must be at least 1, got {p.max_frames}")
     if conf.vpr.threads is not None and conf.vpr.threads < 1:
         raise ConfigError("vpr.threads", f"must be at least 1, got {conf.vpr.threads}")
+    check_verify_conf(conf.vpr.verify, "vpr.verify")
 
 
 def read_conf_file(path: Path) -> dict[str, Any]:

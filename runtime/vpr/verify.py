@@ -121,6 +121,22 @@ def cell_correlation(view_field: F32, view_mask: Mask, ref_field: F32, nadir_px:
     return float(res[iy, ix]), np.array([x0 + ix + nadir_px[0], y0 + iy + nadir_px[1]], float)
 
 
+def check_conf(conf: VerifyConf, where: str = "verify") -> None:
+    """Refuse settings no query can use, naming them as ``where.FIELD``."""
+    from runtime.errors import ConfigError
+
+    for name in ("top_k", "max_view_px"):
+        if getattr(conf, name) < (1 if name == "top_k" else 8):
+            raise ConfigError(f"{where}.{name}", f"too small: {getattr(conf, name)}")
+    if not conf.angles_deg or not all(math.isfinite(a) for a in conf.angles_deg):
+        raise ConfigError(f"{where}.angles_deg", f"needs at least one finite angle, got {list(conf.angles_deg)}",
+                          hint="[0.0] verifies at the given heading only")
+    for name in ("vlad_weight", "blur_px"):
+        v = getattr(conf, name)
+        if not (math.isfinite(v) and v >= 0):
+            raise ConfigError(f"{where}.{name}", f"must be a finite number >= 0, got {v}")
+
+
 def rerank(vlad: F64, verified: F64, conf: VerifyConf) -> NDArray[np.int64]:
     """Order of the shortlist (indices, best first): correlation + ``vlad_weight`` * (VLAD - best VLAD);
     ties keep the VLAD order."""
@@ -136,6 +152,7 @@ class Verifier:
     def __init__(self, pack: Any, conf: VerifyConf) -> None:
         from runtime.pack.format import TILE_IMAGES
 
+        check_conf(conf)
         self.pack = pack
         self.conf = conf
         self.available = conf.method is not Verification.NONE and bool(pack.has_array(TILE_IMAGES))
@@ -235,4 +252,7 @@ def _padded(field: F32, h: int, w: int) -> F32:
     return np.asarray(cv2.copyMakeBorder(field, h, h, w, w, cv2.BORDER_CONSTANT, value=(0.0, 0.0)), np.float32)
 
 
-__all__ = ["Verification", "Verified", "Verifier", "VerifyConf", "cell_correlation", "orientation_field", "rerank"]
+__all__ = [
+    "Verification", "Verified", "Verifier", "VerifyConf", "cell_correlation", "check_conf", "orientation_field",
+    "rerank",
+]
