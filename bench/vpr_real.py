@@ -219,6 +219,19 @@ def run_pair(retriever: Any, queries: Sequence[Query], known: bool) -> tuple[flo
     return hits1 / len(queries), hits5 / len(queries)
 
 
+def verify_conf(name: str) -> Any:
+    """The verification a ``--verify`` name stands for: the product's (``orientation``), the same without the
+    coarse screen (``orientation-30``: the VLAD top 30 verified, VLAD weight 1), or VLAD alone (``none``)."""
+    from runtime.vpr.verify import Verification, VerifyConf
+
+    if name == "orientation-30":
+        return VerifyConf(coarse_k=0, vlad_weight=1.0)
+    return VerifyConf(method=Verification(name))
+
+
+VERIFY_LABELS = {"orientation": "", "orientation-30": " (top 30 verified, no screen)", "none": " (VLAD only)"}
+
+
 def time_queries(pack: Path, queries: Sequence[Query], n: int, verify: Any = None) -> float:
     """Median seconds of the runtime's ``Retriever.query`` (heading known), uncached extractor, one thread."""
     from runtime.vpr.retrieval import Retriever
@@ -292,7 +305,6 @@ def evaluate_setting(
     from runtime.features.extractor import make_extractor
     from runtime.vpr.conf import resolve_vpr
     from runtime.vpr.retrieval import Retriever
-    from runtime.vpr.verify import Verification, VerifyConf
 
     years = naip_years()
     tag = conf_tag(preset, overrides)
@@ -300,8 +312,8 @@ def evaluate_setting(
     packs = {y: build_pack(years[y], preset, overrides, work, tag) for y in maps}
     out = []
     for method in verifies:
-        vc = VerifyConf(method=Verification(method))
-        label = name if vc.method is Verification.ORIENTATION else f"{name} (VLAD only)"
+        vc = verify_conf(method)
+        label = name + VERIFY_LABELS[method]
         done = []
         for mode in modes:
             pairs = []
@@ -353,10 +365,9 @@ def brighton(
             vpr_overrides=_merge(overrides, {"vocab": {"n_clusters": 16}}),
             quiet=True,
         )
-    from runtime.vpr.verify import Verification, VerifyConf
 
     pack = MapPack.open(out)
-    r = Retriever.from_pack(pack, verify=VerifyConf(method=Verification(verify)))
+    r = Retriever.from_pack(pack, verify=verify_conf(verify))
     cam = PinholeRadTan(1600, 900, FC300S_FU, FC300S_FU, 799.5, 449.5)
     hit1 = hit5 = n = 0
     with open(BRIGHTON / "photos.csv") as f:
@@ -566,7 +577,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--verify",
         default="orientation,none",
-        help="spatial verification methods, comma-separated of orientation, none [orientation,none]",
+        help="rankings, comma-separated of orientation (the product's: coarse screen + verification), "
+        "orientation-30 (the VLAD top 30 verified, no screen), none (VLAD only) [orientation,none]",
+    )
+    ap.add_argument(
+        "--seed",
+        type=int,
+        default=1000,
+        help="query views of year Y are drawn with seed SEED+Y; the settings were chosen on 1000 [1000]",
     )
     ap.add_argument("--pairs", action="store_true", help="print the per-pair R@1 grid of every setting")
     ap.add_argument("--no-brighton", action="store_true")
@@ -611,7 +629,7 @@ def main(argv: list[str] | None = None) -> int:
     work = args.work or Path(tempfile.mkdtemp(prefix="vpr_real-"))
     work.mkdir(parents=True, exist_ok=True)
     queries = {
-        m: {y: naip_queries(p, nq, seed=1000 + y, north_up=m == "north") for y, p in years.items()} for m in modes
+        m: {y: naip_queries(p, nq, seed=args.seed + y, north_up=m == "north") for y, p in years.items()} for m in modes
     }
     print(
         f"NAIP {min(years)}-{max(years)} ({len(years)} years), tiles {TILE['footprint_m']:g} m every "

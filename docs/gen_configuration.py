@@ -38,6 +38,8 @@ SECTIONS: list[tuple[str, tuple[str, ...], str, str | None, str]] = [
     ("Visual place recognition (`mapbuild build --preset`)", ("runtime.vpr.conf",), "VprConf", "PRESETS",
      "Extractor, vocabulary, VLAD, PCA and index of a map pack. Recorded in the pack's `describe` stage; the "
      "runtime reads it from there."),
+    ("Spatial verification (`run.json` `vpr.verify`, `foundloc run --conf`)", ("runtime.vpr.verify",), "VerifyConf",
+     None, "The coarse screen and the verification that re-rank the VLAD shortlist when the heading is known."),
     ("Tiling (`mapbuild tile`, `--tile-preset`)", ("mapbuild.tiling",), "TileConf", "PRESETS",
      "The grid of tiles cut from the orthophotos."),
     ("Flight simulator (`mapbuild simulate`)", ("mapbuild.simulate.config",), "SimConf", None,

@@ -134,11 +134,61 @@ def test_no_heading_or_no_verification_keeps_the_vlad_order(pack_2018: Path, ras
 def test_rerank_orders_by_correlation_and_breaks_ties_by_vlad() -> None:
     vlad = np.array([0.9, 0.8, 0.7, 0.6])
     corr = np.array([0.1, 0.5, 0.5, -1.0])
-    order = rerank(vlad, corr, VerifyConf(vlad_weight=1.0))
+    order = rerank(vlad, corr, 1.0)
     assert list(order) == [1, 2, 0, 3]
-    assert list(rerank(vlad, np.zeros(4), VerifyConf())) == [0, 1, 2, 3]
+    assert list(rerank(vlad, np.zeros(4), VerifyConf().vlad_weight)) == [0, 1, 2, 3]
     # a heavy VLAD weight gives the VLAD order back
-    assert list(rerank(vlad, corr, VerifyConf(vlad_weight=100.0))) == [0, 1, 2, 3]
+    assert list(rerank(vlad, corr, 100.0)) == [0, 1, 2, 3]
+
+
+@pytest.mark.parametrize("whole_map_mpx", [4.0, 0.0], ids=["whole-map", "one-by-one"])
+def test_the_coarse_screen_keeps_the_right_tile_more_often_than_the_vlad_order(
+        pack_2018: Path, raster_2020: tuple, whole_map_mpx: float) -> None:
+    """Keeping 5 of the map's 88 tiles: the coarse correlation (of the whole map at once, or of each
+    candidate) keeps a tile within 300 m more often than the VLAD top 5, and for most views; with the
+    screen off it is the VLAD top 5."""
+    from runtime.vpr.verify import Verifier
+
+    r = Retriever.from_pack(pack_2018)
+    conf = VerifyConf(top_k=5, coarse_k=88, whole_map_mpx=whole_map_mpx)
+    v = Verifier(r.pack, conf)
+    assert v.screens_whole_map == (whole_map_mpx > 0)
+    t = r.pack.tiles
+    kept = {"vlad": 0, "screen": 0}
+    places = _places(r, 16)
+    for e, n, h in places:
+        view = r.prepare(_view(raster_2020, e, n, h), heading_deg=h)
+        ids, sc = r.retrieve(view, k=88)
+        near = np.hypot(t.easting[ids] - e, t.northing[ids] - n) <= 300.0
+        keep = v.screen(view, ids, sc.astype(float))
+        assert len(keep) == 5 and len(set(keep.tolist())) == 5
+        kept["screen"] += bool(near[keep].any())
+        kept["vlad"] += bool(near[:5].any())
+    assert kept["screen"] > kept["vlad"] and kept["screen"] >= 0.75 * len(places)
+    off = Verifier(r.pack, VerifyConf(top_k=5, coarse_k=5))
+    assert not off.conf.screens and list(off.screen(view, ids, sc.astype(float))) == [0, 1, 2, 3, 4]
+
+
+def test_the_whole_map_screen_scores_like_each_candidates_own_correlation(
+        pack_2018: Path, raster_2020: tuple) -> None:
+    """One correlation over the whole map's mosaic gives each tile about the score its own cell's
+    correlation gives (the mosaics differ only where tiles overlap), and the shortlist then spans the map."""
+    r = Retriever.from_pack(pack_2018)
+    v = r.verifier
+    ids = np.arange(r.pack.n_tiles)
+    assert v.screens_whole_map and r.shortlist(5, heading_known=True) == r.pack.n_tiles
+    assert r.shortlist(5, heading_known=False) == 5
+    for e, n, h in _places(r, 4):
+        view = r.prepare(_view(raster_2020, e, n, h), heading_deg=h)
+        work = v._work(view, coarse=True)
+        assert work is not None
+        whole = v._whole_map_scores(work, ids)
+        each = v.verify(view, ids, coarse=True)
+        assert whole is not None and each is not None
+        assert np.corrcoef(whole, each.scores)[0, 1] > 0.85
+        assert len(set(np.argsort(-whole)[:10]) & set(np.argsort(-each.scores)[:10])) >= 6
+    small = Retriever.from_pack(pack_2018, verify=VerifyConf(whole_map_mpx=0.0))
+    assert small.shortlist(5, heading_known=True) == VerifyConf().coarse_k
 
 
 def test_a_view_with_little_ground_is_not_verified(pack_2018: Path) -> None:
@@ -166,7 +216,9 @@ def test_foundloc_query_reports_the_verified_ranking(pack_2018: Path, raster_202
 
 
 @pytest.mark.parametrize(("setting", "value"), [("top_k", 0), ("angles_deg", []), ("vlad_weight", -1.0),
-                                                ("max_view_px", 4)])
+                                                ("max_view_px", 4), ("coarse_k", -1), ("coarse_view_px", 4),
+                                                ("coarse_vlad_weight", float("nan")), ("coarse_blur_px", -1.0),
+                                                ("whole_map_mpx", -1.0)])
 def test_unusable_verification_settings_are_refused_by_name(setting: str, value: object) -> None:
     from runtime.errors import ConfigError
     from runtime.localize.conf import resolve_run_conf

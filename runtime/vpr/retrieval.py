@@ -257,7 +257,11 @@ class Retriever:
     def shortlist(self, k: int, heading_known: bool) -> int:
         """How many VLAD candidates to search for ``k`` answers: spatial verification, which runs only with
         a known heading, re-ranks a longer list."""
-        return max(k, self.verifier.conf.top_k) if heading_known and self.verifier.available else k
+        v = self.verifier
+        if not (heading_known and v.available):
+            return k
+        # a screen of the whole map needs every tile's VLAD cosine, which a flat search gives cheaply
+        return max(k, int(self.index.ntotal)) if v.screens_whole_map else max(k, v.conf.top_k, v.conf.coarse_k)
 
     def verified(
         self, view: PreparedView, tile_ids: NDArray[np.int64], scores: Any, k: int
@@ -265,10 +269,12 @@ class Retriever:
         """The best ``k`` of a VLAD shortlist (ids and their VLAD scores, best first), re-ranked by spatial
         verification of ``view`` (:mod:`runtime.vpr.verify`) with its result in the same order; the VLAD
         order and None when verification does not run."""
+        keep = self.verifier.screen(view, tile_ids, np.asarray(scores, float))
+        tile_ids, scores = tile_ids[keep], scores[keep]
         checked = self.verifier.verify(view, tile_ids)
         if checked is None:
             return tile_ids[:k], scores[:k], None
-        order = rerank(np.asarray(scores, float), checked.scores, self.verifier.conf)[:k]
+        order = rerank(np.asarray(scores, float), checked.scores, self.verifier.conf.vlad_weight)[:k]
         return tile_ids[order], scores[order], Verified(checked.scores[order], checked.en_map[order])
 
 

@@ -17,8 +17,12 @@ the masked normalised cross-correlation ``<f_view, f_map(. + t)> / (|f_view| |f_
 over the translations ``t`` that put the view's nadir point inside the tile's own grid cell (a square of
 one stride around its centre), so a neighbour of the right place cannot borrow the right place's peak.
 
-The shortlist is then ranked by ``score + vlad_weight * (vlad - best vlad)``: the correlation decides
-where it is confident and VLAD breaks its near-ties. The peak also gives the nadir point's map position
+Two stages use that score. A coarse *screen* (40 px working views) scores every tile of the map with one
+correlation over the whole map's mosaic (or, on a map too large for that, the VLAD top ``coarse_k`` one by
+one) and keeps the best ``top_k``; *verification* at 128 px ranks those by
+``score + vlad_weight * (vlad - best vlad)``: the correlation decides where it is confident and VLAD breaks
+its near-ties. The screen exists because verification can only promote what reaches it, and the VLAD
+shortlist was the limit. The peak also gives the nadir point's map position
 to a working pixel (``Verified.en_map``), finer than the tile centre.
 
 Chosen on real imagery (``bench/vpr_real.py``: NAIP aerial photographs of one place in ten different
@@ -54,11 +58,25 @@ class Verification(enum.Enum):
 
 @dataclass(frozen=True)
 class VerifyConf:
+    """Two stages, chosen on 720 NAIP views across ten years (``bench/vpr_real.py``), not on generated maps:
+    a coarse screen keeps the best ``top_k`` of the candidates, verification at ``max_view_px`` ranks them.
+    The right tile was in the VLAD top 10 / 30 / 60 for 79 / 94 / 99 % of those views, so screening more
+    widens what verification can promote: R@1 0.86 (the VLAD top 30 verified) -> 0.93 (every tile of those
+    88-tile maps screened, 30 verified), and 0.95 on 720 other views."""
+
     method: Verification = Verification.ORIENTATION
-    # shortlist length: on NAIP across years the right tile was in the VLAD top 10 / 20 / 30 for 82 / 89 /
-    # 95 % of the views (bench/vpr_real.py), and verification moves it to rank 1 from anywhere in the list
-    top_k: int = 30
-    vlad_weight: float = 1.0  # rank by correlation + vlad_weight * (VLAD cosine - the best one)
+    top_k: int = 30  # candidates verified at the full working size
+    # the screen correlates the view with the whole map at once (one mosaic of every tile at the coarse
+    # size, its field computed once) when that mosaic has at most this many megapixels, e.g. about 3 x 3 km
+    # of 60 m tiles; larger maps screen the VLAD top ``coarse_k`` one by one
+    whole_map_mpx: float = 4.0
+    coarse_k: int = 120  # VLAD candidates screened one by one on larger maps; at most top_k turns the screen off
+    coarse_view_px: int = 40  # the screen's working size: 64 px was within noise at twice the cost
+    coarse_blur_px: float = 0.7  # Gaussian sigma before the screen's gradients (working pixels)
+    coarse_vlad_weight: float = 0.5  # the screen keeps the best of correlation + this * (VLAD - best VLAD)
+    # the final rank: correlation + vlad_weight * (VLAD cosine - the best one). With a screen, VLAD has
+    # already voted: 0 / 0.25 / 0.5 / 1 gave R@1 0.929 / 0.929 / 0.925 / 0.910, 0.25 the best worst pair
+    vlad_weight: float = 0.25
     blur_px: float = 1.0  # Gaussian sigma before the gradients (working pixels)
     # working resolution: views are correlated at most this many pixels on a side (larger tiles are
     # downsampled with the view), which bounds the cost per candidate
@@ -68,7 +86,11 @@ class VerifyConf:
     # views, R@1 at a heading error of 0 / 5 / 10 deg: one angle 0.86 / 0.86 / 0.65, these three
     # 0.85 / 0.87 / 0.82 (VLAD alone 0.50 / 0.46 / 0.43); a compass errs by that much near motors
     angles_deg: tuple[float, ...] = (-8.0, 0.0, 8.0)
-    cache_tiles: int = 512  # decoded tile images kept between queries (consecutive keyframes overlap)
+    cache_tiles: int = 1024  # decoded tile images kept between queries (consecutive keyframes overlap)
+
+    @property
+    def screens(self) -> bool:
+        return self.coarse_k > self.top_k
 
 
 @dataclass(frozen=True)
@@ -77,6 +99,22 @@ class Verified:
 
     scores: F64  # (k,) normalised correlation in [-1, 1]; -1 where nothing could be compared
     en_map: F64  # (k, 2) the view's nadir point at the cell's correlation peak (pack CRS)
+
+
+@dataclass(frozen=True)
+class _Work:
+    """A view at one working size: its fields at every angle tried and where its nadir pixel is."""
+
+    fields: list[tuple[F32, Mask]]
+    nadir: F64  # the nadir pixel (col, row) of the working view
+    tile_px: int  # tiles at this size have the view's working resolution
+    blur_px: float
+    reach_m: float  # how far the view reaches from its nadir point
+    half_px: float  # half a grid cell, working pixels
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.fields[0][1].shape  # type: ignore[return-value]
 
 
 def orientation_field(image: U8, valid: Mask, blur_px: float) -> tuple[F32, Mask]:
@@ -125,23 +163,23 @@ def check_conf(conf: VerifyConf, where: str = "verify") -> None:
     """Refuse settings no query can use, naming them as ``where.FIELD``."""
     from runtime.errors import ConfigError
 
-    for name in ("top_k", "max_view_px"):
-        if getattr(conf, name) < (1 if name == "top_k" else 8):
-            raise ConfigError(f"{where}.{name}", f"too small: {getattr(conf, name)}")
+    for name, least in (("top_k", 1), ("coarse_k", 0), ("max_view_px", 8), ("coarse_view_px", 8)):
+        if getattr(conf, name) < least:
+            raise ConfigError(f"{where}.{name}", f"too small: {getattr(conf, name)} (at least {least})")
     if not conf.angles_deg or not all(math.isfinite(a) for a in conf.angles_deg):
         raise ConfigError(f"{where}.angles_deg", f"needs at least one finite angle, got {list(conf.angles_deg)}",
                           hint="[0.0] verifies at the given heading only")
-    for name in ("vlad_weight", "blur_px"):
+    for name in ("vlad_weight", "coarse_vlad_weight", "blur_px", "coarse_blur_px", "whole_map_mpx"):
         v = getattr(conf, name)
         if not (math.isfinite(v) and v >= 0):
             raise ConfigError(f"{where}.{name}", f"must be a finite number >= 0, got {v}")
 
 
-def rerank(vlad: F64, verified: F64, conf: VerifyConf) -> NDArray[np.int64]:
+def rerank(vlad: F64, verified: F64, vlad_weight: float) -> NDArray[np.int64]:
     """Order of the shortlist (indices, best first): correlation + ``vlad_weight`` * (VLAD - best VLAD);
     ties keep the VLAD order."""
     v = np.asarray(vlad, float)
-    key = np.asarray(verified, float) + conf.vlad_weight * (v - (v.max() if v.size else 0.0))
+    key = np.asarray(verified, float) + vlad_weight * (v - (v.max() if v.size else 0.0))
     return np.asarray(np.argsort(-key, kind="stable"), np.int64)
 
 
@@ -157,41 +195,127 @@ class Verifier:
         self.conf = conf
         self.available = conf.method is not Verification.NONE and bool(pack.has_array(TILE_IMAGES))
         self._tiles: OrderedDict[tuple[int, int], U8] = OrderedDict()
+        self._maps: dict[tuple[int, float], tuple[Reference, F32]] = {}
 
-    def verify(self, view: PreparedView, tile_ids: NDArray[np.int64]) -> Verified | None:
-        """Scores of ``tile_ids`` for ``view`` (north-up, as prepared for the query); None when the view
-        has too little valid ground or verification is not available."""
-        if not self.available or view.valid_fraction < self.conf.min_valid or len(tile_ids) == 0:
+    @property
+    def screens_whole_map(self) -> bool:
+        """Whether the screen can see every tile (the map's coarse mosaic fits ``whole_map_mpx``) when the view
+        covers about one tile footprint."""
+        c = self.conf
+        return self.available and c.screens and self._map_mpx(c.coarse_view_px) <= c.whole_map_mpx
+
+    def verify(self, view: PreparedView, tile_ids: NDArray[np.int64], coarse: bool = False) -> Verified | None:
+        """Scores of ``tile_ids`` for ``view`` (north-up, as prepared for the query) at the full working size,
+        or the screen's coarse one; None when the view has too little valid ground or verification is not
+        available."""
+        work = self._work(view, coarse) if len(tile_ids) else None
+        if work is None:
             return None
         grid = self.pack.grid
-        view_mpp = float(view.m_per_px) if view.m_per_px is not None else float(grid.gsd_m)
-        # working tiles of a whole number of pixels, no larger than the view's working size allows
-        side_m = view_mpp * max(view.valid.shape)
-        tile_work_px = max(8, min(int(grid.tile_px), round(self.conf.max_view_px * grid.footprint_m / side_m)))
-        work_mpp = float(grid.footprint_m) / tile_work_px
-        vimg, vvalid = _resample(view.image, view.valid, view_mpp / work_mpp)
-        h, w = vvalid.shape
-        off = np.asarray(view.centre_offset_en_m, float)
-        nadir = np.array([(w - 1) / 2 - off[0] / work_mpp, (h - 1) / 2 + off[1] / work_mpp])
-        fields = [orientation_field(*_turned(vimg, vvalid, nadir, a), self.conf.blur_px) for a in self.conf.angles_deg]
-        if fields[0][1].sum() < 16:
-            return None
-        # the map a placement can see: the cell, widened by the view's reach from its nadir point
-        reach_m = float(np.max(np.abs(np.r_[nadir, w - 1 - nadir[0], h - 1 - nadir[1]]))) * work_mpp
         scores = np.full(len(tile_ids), -1.0)
         en = np.full((len(tile_ids), 2), np.nan)
-        half_px = float(grid.stride_m) / 2 / work_mpp
+        h, w = work.shape
+        pad = np.array([w, h], float)
         for i, tid in enumerate(np.asarray(tile_ids, np.int64)):
-            ref = self._reference(int(tid), float(grid.stride_m) / 2 + reach_m, tile_work_px)
-            rfield = _padded(orientation_field(ref.image, ref.valid, self.conf.blur_px)[0], h, w)
-            pad = np.array([w, h], float)
+            ref = self._reference(int(tid), float(grid.stride_m) / 2 + work.reach_m, work.tile_px)
+            rfield = _padded(orientation_field(ref.image, ref.valid, work.blur_px)[0], h, w)
             cell = ref.en_to_px(ref.anchor_en)[0] + pad
-            s, px = max((cell_correlation(vf, vm, rfield, nadir, cell, half_px) for vf, vm in fields),
+            s, px = max((cell_correlation(vf, vm, rfield, work.nadir, cell, work.half_px) for vf, vm in work.fields),
                         key=lambda r: r[0])
             scores[i] = s
             if np.isfinite(px).all():
                 en[i] = ref.px_to_en(px - pad)[0]
         return Verified(scores, en)
+
+    def screen(self, view: PreparedView, tile_ids: NDArray[np.int64], vlad: F64) -> NDArray[np.int64]:
+        """Indices into ``tile_ids`` (a VLAD shortlist, best first, with its cosines ``vlad``) of the
+        ``top_k`` worth verifying in full: the best by coarse correlation + ``coarse_vlad_weight`` * VLAD,
+        over all of them when the whole map is screened at once, else over the first ``coarse_k``. The VLAD
+        order's first ``top_k`` when the screen is off or cannot run."""
+        n, k = len(tile_ids), self.conf.top_k
+        if not self.conf.screens or n <= k:
+            return np.arange(min(n, k), dtype=np.int64)
+        work = self._work(view, coarse=True)
+        if work is None:
+            return np.arange(k, dtype=np.int64)
+        scores = self._whole_map_scores(work, tile_ids)
+        if scores is None:
+            n = min(n, self.conf.coarse_k)
+            checked = self.verify(view, tile_ids[:n], coarse=True)
+            scores = checked.scores if checked is not None else np.zeros(n)
+        return rerank(np.asarray(vlad, float)[:n], scores, self.conf.coarse_vlad_weight)[:k]
+
+    def _work(self, view: PreparedView, coarse: bool) -> _Work | None:
+        """The view at a working size (the screen's or the full one) with its fields at every angle tried;
+        None when it has too little valid ground or verification is not available."""
+        c = self.conf
+        if not self.available or view.valid_fraction < c.min_valid:
+            return None
+        view_px, blur = (c.coarse_view_px, c.coarse_blur_px) if coarse else (c.max_view_px, c.blur_px)
+        grid = self.pack.grid
+        view_mpp = float(view.m_per_px) if view.m_per_px is not None else float(grid.gsd_m)
+        # working tiles of a whole number of pixels, no larger than the view's working size allows
+        side_m = view_mpp * max(view.valid.shape)
+        tile_px = max(8, min(int(grid.tile_px), round(view_px * grid.footprint_m / side_m)))
+        work_mpp = float(grid.footprint_m) / tile_px
+        vimg, vvalid = _resample(view.image, view.valid, view_mpp / work_mpp)
+        h, w = vvalid.shape
+        off = np.asarray(view.centre_offset_en_m, float)
+        nadir = np.array([(w - 1) / 2 - off[0] / work_mpp, (h - 1) / 2 + off[1] / work_mpp])
+        fields = [orientation_field(*_turned(vimg, vvalid, nadir, a), blur) for a in c.angles_deg]
+        if fields[0][1].sum() < 16:
+            return None
+        # the map a placement can see: the cell, widened by the view's reach from its nadir point
+        reach_m = float(np.max(np.abs(np.r_[nadir, w - 1 - nadir[0], h - 1 - nadir[1]]))) * work_mpp
+        return _Work(fields, nadir, tile_px, blur, reach_m, float(grid.stride_m) / 2 / work_mpp)
+
+    def _map_mpx(self, tile_px: int) -> float:
+        """Megapixels of the whole map mosaicked with tiles of ``tile_px`` pixels."""
+        e0, n0, e1, n1 = self.pack.bounds
+        mpp = float(self.pack.grid.footprint_m) / tile_px
+        return (e1 - e0) * (n1 - n0) / mpp**2 / 1e6
+
+    def _whole_map_scores(self, work: _Work, tile_ids: NDArray[np.int64]) -> F64 | None:
+        """Coarse scores of ``tile_ids`` from one correlation of the view over the whole map (each tile's
+        best placement with the nadir point in its cell, as :func:`cell_correlation`); None when the map's
+        mosaic at this working size exceeds ``whole_map_mpx``."""
+        if self._map_mpx(work.tile_px) > self.conf.whole_map_mpx:
+            return None
+        ref, rfield = self._map_field(work.tile_px, work.blur_px)
+        h, w = work.shape
+        field = _padded(rfield, h, w)
+        res = np.full((field.shape[0] - h + 1, field.shape[1] - w + 1), -1.0, np.float32)
+        for vf, vm in work.fields:
+            mask = np.repeat(vm.astype(np.float32)[..., None], 2, axis=2)
+            r = cv2.matchTemplate(field, vf, cv2.TM_CCORR_NORMED, mask=mask)
+            np.maximum(res, np.nan_to_num(r, nan=-1.0, posinf=-1.0, neginf=-1.0), out=res)
+        t = self.pack.tiles
+        ids = np.asarray(tile_ids, np.int64)
+        # placement (top-left, padded pixels) that puts the nadir on a tile's centre
+        x = ref.en_to_px(np.c_[t.easting[ids], t.northing[ids]]) + np.array([w, h]) - work.nadir
+        lo = np.clip(np.ceil(x - work.half_px), 0, None).astype(int)
+        hi = np.floor(x + work.half_px).astype(int) + 1
+        out = np.full(len(ids), -1.0)
+        for i in range(len(ids)):
+            cell = res[lo[i, 1]: hi[i, 1], lo[i, 0]: hi[i, 0]]
+            if cell.size:
+                out[i] = float(cell.max())
+        return out
+
+    def _map_field(self, tile_px: int, blur_px: float) -> tuple[Reference, F32]:
+        """The whole map mosaicked at ``tile_px`` per tile and its orientation field, built once per size."""
+        key = (tile_px, blur_px)
+        if key not in self._maps:
+            t = self.pack.tiles
+            ids = list(range(len(t.easting)))
+            imgs = [_shrunk(im, tile_px) for i0 in range(0, len(ids), 64)
+                    for im in self.pack.tile_images(ids[i0: i0 + 64])]
+            ref = reference_from_tiles(imgs, np.c_[t.easting, t.northing], float(self.pack.grid.footprint_m) / tile_px,
+                                       snap=True)
+            while len(self._maps) >= 2:  # altitudes of one flight need one or two sizes
+                self._maps.pop(next(iter(self._maps)))
+            self._maps[key] = (ref, orientation_field(ref.image, ref.valid, blur_px)[0])
+        return self._maps[key]
 
     def _reference(self, tile_id: int, half_m: float, tile_px: int) -> Reference:
         """The tile and every tile overlapping the square ``half_m`` around its centre, each at ``tile_px``
@@ -211,16 +335,20 @@ class Verifier:
         key = (tile_id, px)
         img = self._tiles.pop(key, None)
         if img is None:
-            img = np.asarray(self.pack.tile_images([tile_id])[0])
-            if img.shape[0] != px:
-                small = cv2.resize(img, (px, px), interpolation=cv2.INTER_AREA)
-                keep = cv2.resize(data_mask(img).astype(np.float32), (px, px), interpolation=cv2.INTER_AREA) > 0.99
-                # valid pixels must not turn black (black is no-data): lift them to at least 1
-                img = np.where(keep[..., None], np.maximum(small, 1), 0).astype(np.uint8)
+            img = _shrunk(np.asarray(self.pack.tile_images([tile_id])[0]), px)
         self._tiles[key] = img
         while len(self._tiles) > self.conf.cache_tiles:
             self._tiles.popitem(last=False)
         return img
+
+
+def _shrunk(img: U8, px: int) -> U8:
+    """A tile image at ``px`` pixels, area-averaged; no-data stays black and data never turns black."""
+    if img.shape[0] == px:
+        return img
+    small = cv2.resize(img, (px, px), interpolation=cv2.INTER_AREA)
+    keep = cv2.resize(data_mask(img).astype(np.float32), (px, px), interpolation=cv2.INTER_AREA) > 0.99
+    return np.where(keep[..., None], np.maximum(small, 1), 0).astype(np.uint8)
 
 
 def _resample(image: U8, valid: Mask, s: float) -> tuple[U8, Mask]:
