@@ -141,7 +141,7 @@ def test_rerank_orders_by_correlation_and_breaks_ties_by_vlad() -> None:
     assert list(rerank(vlad, corr, 100.0)) == [0, 1, 2, 3]
 
 
-@pytest.mark.parametrize("whole_map_mpx", [4.0, 0.0], ids=["whole-map", "one-by-one"])
+@pytest.mark.parametrize("whole_map_mpx", [1.0, 0.0], ids=["whole-map", "one-by-one"])
 def test_the_coarse_screen_keeps_the_right_tile_more_often_than_the_vlad_order(
         pack_2018: Path, raster_2020: tuple, whole_map_mpx: float) -> None:
     """Keeping 5 of the map's 88 tiles: the coarse correlation (of the whole map at once, or of each

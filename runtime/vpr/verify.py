@@ -67,9 +67,9 @@ class VerifyConf:
     method: Verification = Verification.ORIENTATION
     top_k: int = 30  # candidates verified at the full working size
     # the screen correlates the view with the whole map at once (one mosaic of every tile at the coarse
-    # size, its field computed once) when that mosaic has at most this many megapixels, e.g. about 3 x 3 km
-    # of 60 m tiles; larger maps screen the VLAD top ``coarse_k`` one by one
-    whole_map_mpx: float = 4.0
+    # size, built on the first query, and its spectrum) when that mosaic has at most this many megapixels:
+    # about 1.5 x 1.5 km of 60 m tiles. Larger maps screen the VLAD top ``coarse_k`` one by one
+    whole_map_mpx: float = 1.0
     coarse_k: int = 120  # VLAD candidates screened one by one on larger maps; at most top_k turns the screen off
     coarse_view_px: int = 40  # the screen's working size: 64 px was within noise at twice the cost
     coarse_blur_px: float = 0.7  # Gaussian sigma before the screen's gradients (working pixels)
@@ -115,6 +115,49 @@ class _Work:
     @property
     def shape(self) -> tuple[int, int]:
         return self.fields[0][1].shape  # type: ignore[return-value]
+
+
+class _MapSpectrum:
+    """The whole map's orientation field (zero-padded by ``pad`` on every side) in the Fourier domain, so that
+    correlating a view over all of it costs a few FFTs of the map's size per heading tried.
+
+    The masked normalised cross-correlation of :func:`cell_correlation`, ``<f, g> / (|f| |g_masked|)``, as
+    two correlations: the field's channels with the view's, and the field's energy with the view's mask.
+    Circular correlation equals the linear one at every placement that keeps the view inside the padded
+    field, which are the only ones read (:meth:`valid_shape`)."""
+
+    def __init__(self, ref: Reference, field: F32, pad: int) -> None:
+        from scipy import fft
+
+        self.ref = ref
+        self.pad = np.array([pad, pad], float)
+        self.field_shape = field.shape[:2]
+        self.shape = (fft.next_fast_len(field.shape[0], real=True), fft.next_fast_len(field.shape[1], real=True))
+        energy = np.asarray(field[..., 0] ** 2 + field[..., 1] ** 2, np.float32)
+        self._spectra = [fft.rfft2(a, s=self.shape) for a in (field[..., 0], field[..., 1], energy)]
+        self._scale = float(np.max(energy)) if energy.size else 0.0
+
+    def valid_shape(self, h: int, w: int) -> tuple[int, int]:
+        return self.field_shape[0] - h + 1, self.field_shape[1] - w + 1
+
+    def ncc(self, view_field: F32, view_mask: Mask) -> F32:
+        """NCC at every placement (top-left corner, padded pixels) of the view; -1 where no map is seen."""
+        from scipy import fft
+
+        h, w = view_mask.shape
+        f0, f1, fe = self._spectra
+        t0, t1, tm = (np.conj(fft.rfft2(a, s=self.shape)) for a in
+                      (view_field[..., 0], view_field[..., 1], view_mask.astype(np.float32)))
+        num = fft.irfft2(f0 * t0 + f1 * t1, s=self.shape)
+        energy = fft.irfft2(fe * tm, s=self.shape)
+        vh, vw = self.valid_shape(h, w)
+        num, energy = num[:vh, :vw], energy[:vh, :vw]
+        norm = float(np.sum(view_field.astype(np.float64) ** 2))
+        # below the FFT's rounding of the largest energy, the map under the view is flat or absent
+        seen = energy > 1e-5 * max(self._scale, 1e-12)
+        out = np.full((vh, vw), -1.0, np.float32)
+        out[seen] = num[seen] / np.sqrt(energy[seen] * norm)
+        return np.clip(out, -1.0, 1.0)
 
 
 def orientation_field(image: U8, valid: Mask, blur_px: float) -> tuple[F32, Mask]:
@@ -195,7 +238,7 @@ class Verifier:
         self.conf = conf
         self.available = conf.method is not Verification.NONE and bool(pack.has_array(TILE_IMAGES))
         self._tiles: OrderedDict[tuple[int, int], U8] = OrderedDict()
-        self._maps: dict[tuple[int, float], tuple[Reference, F32]] = {}
+        self._maps: dict[tuple[int, float, int], _MapSpectrum] = {}
 
     @property
     def screens_whole_map(self) -> bool:
@@ -281,18 +324,15 @@ class Verifier:
         mosaic at this working size exceeds ``whole_map_mpx``."""
         if self._map_mpx(work.tile_px) > self.conf.whole_map_mpx:
             return None
-        ref, rfield = self._map_field(work.tile_px, work.blur_px)
         h, w = work.shape
-        field = _padded(rfield, h, w)
-        res = np.full((field.shape[0] - h + 1, field.shape[1] - w + 1), -1.0, np.float32)
+        spec = self._map_spectrum(work.tile_px, work.blur_px, max(h, w))
+        res = np.full(spec.valid_shape(h, w), -1.0, np.float32)
         for vf, vm in work.fields:
-            mask = np.repeat(vm.astype(np.float32)[..., None], 2, axis=2)
-            r = cv2.matchTemplate(field, vf, cv2.TM_CCORR_NORMED, mask=mask)
-            np.maximum(res, np.nan_to_num(r, nan=-1.0, posinf=-1.0, neginf=-1.0), out=res)
+            np.maximum(res, spec.ncc(vf, vm), out=res)
         t = self.pack.tiles
         ids = np.asarray(tile_ids, np.int64)
         # placement (top-left, padded pixels) that puts the nadir on a tile's centre
-        x = ref.en_to_px(np.c_[t.easting[ids], t.northing[ids]]) + np.array([w, h]) - work.nadir
+        x = spec.ref.en_to_px(np.c_[t.easting[ids], t.northing[ids]]) + spec.pad - work.nadir
         lo = np.clip(np.ceil(x - work.half_px), 0, None).astype(int)
         hi = np.floor(x + work.half_px).astype(int) + 1
         out = np.full(len(ids), -1.0)
@@ -302,9 +342,10 @@ class Verifier:
                 out[i] = float(cell.max())
         return out
 
-    def _map_field(self, tile_px: int, blur_px: float) -> tuple[Reference, F32]:
-        """The whole map mosaicked at ``tile_px`` per tile and its orientation field, built once per size."""
-        key = (tile_px, blur_px)
+    def _map_spectrum(self, tile_px: int, blur_px: float, pad: int) -> _MapSpectrum:
+        """The whole map mosaicked at ``tile_px`` per tile, its orientation field padded by ``pad`` and that
+        field's spectra, built once per working size (one or two per flight: altitudes change slowly)."""
+        key = (tile_px, blur_px, pad)
         if key not in self._maps:
             t = self.pack.tiles
             ids = list(range(len(t.easting)))
@@ -312,9 +353,10 @@ class Verifier:
                     for im in self.pack.tile_images(ids[i0: i0 + 64])]
             ref = reference_from_tiles(imgs, np.c_[t.easting, t.northing], float(self.pack.grid.footprint_m) / tile_px,
                                        snap=True)
-            while len(self._maps) >= 2:  # altitudes of one flight need one or two sizes
+            field = _padded(orientation_field(ref.image, ref.valid, blur_px)[0], pad, pad)
+            while len(self._maps) >= 2:
                 self._maps.pop(next(iter(self._maps)))
-            self._maps[key] = (ref, orientation_field(ref.image, ref.valid, blur_px)[0])
+            self._maps[key] = _MapSpectrum(ref, field, pad)
         return self._maps[key]
 
     def _reference(self, tile_id: int, half_m: float, tile_px: int) -> Reference:
