@@ -178,6 +178,13 @@ def orientation_field(image: U8, valid: Mask, blur_px: float) -> tuple[F32, Mask
     return out, inner
 
 
+def cell_placements(cell_px: F64, nadir_px: F64, half_px: float) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """First and last placements (template top-left ``(col, row)``, inclusive, not below 0) that put the
+    view's nadir pixel inside the square cell ``cell_px +- half_px``; ``cell_px`` may be ``(n, 2)``."""
+    lo = np.clip(np.ceil(cell_px - half_px - nadir_px), 0, None).astype(np.int64)
+    return lo, np.floor(cell_px + half_px - nadir_px).astype(np.int64)
+
+
 def cell_correlation(view_field: F32, view_mask: Mask, ref_field: F32, nadir_px: F64, cell_px: F64,
                      half_px: float) -> tuple[float, F64]:
     """Best masked normalised cross-correlation of the view over the reference with the view's nadir
@@ -185,12 +192,10 @@ def cell_correlation(view_field: F32, view_mask: Mask, ref_field: F32, nadir_px:
 
     The reference must be padded so every such placement fits (:func:`_padded`)."""
     h, w = view_mask.shape
-    # placements (template top-left, reference pixels) that put the nadir pixel inside the cell: only the
-    # reference under those is correlated
-    x0 = max(0, int(math.ceil(cell_px[0] - half_px - nadir_px[0])))
-    y0 = max(0, int(math.ceil(cell_px[1] - half_px - nadir_px[1])))
-    x1 = min(ref_field.shape[1] - w, int(math.floor(cell_px[0] + half_px - nadir_px[0])))
-    y1 = min(ref_field.shape[0] - h, int(math.floor(cell_px[1] + half_px - nadir_px[1])))
+    # only the reference under the placements that put the nadir pixel inside the cell is correlated
+    lo, hi = cell_placements(np.asarray(cell_px, float), np.asarray(nadir_px, float), half_px)
+    x0, y0 = int(lo[0]), int(lo[1])
+    x1, y1 = min(ref_field.shape[1] - w, int(hi[0])), min(ref_field.shape[0] - h, int(hi[1]))
     if h == 0 or w == 0 or x1 < x0 or y1 < y0:
         return -1.0, np.full(2, np.nan)
     crop = np.ascontiguousarray(ref_field[y0: y1 + h, x0: x1 + w])
@@ -252,8 +257,10 @@ class Verifier:
         or the screen's coarse one; None when the view has too little valid ground or verification is not
         available."""
         work = self._work(view, coarse) if len(tile_ids) else None
-        if work is None:
-            return None
+        return None if work is None else self._scores(work, tile_ids)
+
+    def _scores(self, work: _Work, tile_ids: NDArray[np.int64]) -> Verified:
+        """Each tile's own-cell correlation with the view at ``work``'s size, one reference per tile."""
         grid = self.pack.grid
         scores = np.full(len(tile_ids), -1.0)
         en = np.full((len(tile_ids), 2), np.nan)
@@ -284,8 +291,7 @@ class Verifier:
         scores = self._whole_map_scores(work, tile_ids)
         if scores is None:
             n = min(n, self.conf.coarse_k)
-            checked = self.verify(view, tile_ids[:n], coarse=True)
-            scores = checked.scores if checked is not None else np.zeros(n)
+            scores = self._scores(work, tile_ids[:n]).scores
         return rerank(np.asarray(vlad, float)[:n], scores, self.conf.coarse_vlad_weight)[:k]
 
     def _work(self, view: PreparedView, coarse: bool) -> _Work | None:
@@ -331,13 +337,11 @@ class Verifier:
             np.maximum(res, spec.ncc(vf, vm), out=res)
         t = self.pack.tiles
         ids = np.asarray(tile_ids, np.int64)
-        # placement (top-left, padded pixels) that puts the nadir on a tile's centre
-        x = spec.ref.en_to_px(np.c_[t.easting[ids], t.northing[ids]]) + spec.pad - work.nadir
-        lo = np.clip(np.ceil(x - work.half_px), 0, None).astype(int)
-        hi = np.floor(x + work.half_px).astype(int) + 1
+        cells = spec.ref.en_to_px(np.c_[t.easting[ids], t.northing[ids]]) + spec.pad  # padded pixels
+        lo, hi = cell_placements(cells, work.nadir, work.half_px)
         out = np.full(len(ids), -1.0)
         for i in range(len(ids)):
-            cell = res[lo[i, 1]: hi[i, 1], lo[i, 0]: hi[i, 0]]
+            cell = res[lo[i, 1]: hi[i, 1] + 1, lo[i, 0]: hi[i, 0] + 1]
             if cell.size:
                 out[i] = float(cell.max())
         return out
@@ -423,6 +427,6 @@ def _padded(field: F32, h: int, w: int) -> F32:
 
 
 __all__ = [
-    "Verification", "Verified", "Verifier", "VerifyConf", "cell_correlation", "check_conf", "orientation_field",
-    "rerank",
+    "Verification", "Verified", "Verifier", "VerifyConf", "cell_correlation", "cell_placements", "check_conf",
+    "orientation_field", "rerank",
 ]
