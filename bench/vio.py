@@ -43,6 +43,10 @@ wall clock (the real-time budget, faithful only on an idle machine).
     python bench/vio.py --scale-sigma FLIGHT --modes baro range   # the estimator's own scale sigma (needs truth)
     python bench/vio.py --scale-sigma FLIGHT --modes baro --duration 15 --conf '{"backend": {"lag_s": 100}}'  # batch
     python bench/vio.py --no-synthetic --flights FLIGHT --preset no_ground   # A/B: altitude on the camera's z only
+    # take-offs from hover and hard stops: simulated (consumer IMU, no calibration, 20 Hz 640x512 at 70 m, hover then
+    # --takeoff-accels, a 1 g stop and hover at the end) over seeds, and the --flights (the independent ones)
+    nice -n 5 python bench/vio.py --takeoff --takeoff-accels 1.5 2.5 4 --seeds 2 \
+        --flights ../shared/data/independent_flights/autzen_dusk ../shared/data/independent_flights/naip2012_dusk
 
 A cache made before a change of the simulator's configuration fields is refused ("holds a different flight"):
 delete ``--sim-dir`` and let it simulate again.
@@ -423,6 +427,91 @@ def _flight_truth(fl: Any) -> Any:
     return truth
 
 
+def takeoff_row(fl: Any, conf: Any) -> dict[str, Any]:
+    """One flight's start and end through the VIO (rangefinder and barometer): when it first reports tracking, its
+    scale then against the truth (the estimated over the true path length over the next ``_INIT_SPAN_S``, and the
+    flow check's own estimate), re-initialisations, IMU shocks, resets, and the drift of the tracked part."""
+    vio = VioEstimator(fl.camera, conf)
+    truth = _flight_truth(fl)
+    t_first: int | None = None
+    t_track: int | None = None
+    est, gt, t_est, n_reset_frames = [], [], [], 0
+    for kind, t, payload in flight_events(fl, use_range=True, use_baro=True):
+        e = vio.feed(kind, t, payload)
+        if e is None:
+            continue
+        t_first = t if t_first is None else t_first
+        n_reset_frames += e.status is VioStatus.RESET
+        if t_track is None and e.status is VioStatus.TRACKING:
+            t_track = t
+        if e.status in (VioStatus.TRACKING, VioStatus.DEGRADED) and t_track is not None:
+            est.append(e.T_odom_body[:3, 3])
+            gt.append(truth(t))
+            t_est.append(t)
+    row: dict[str, Any] = {"resets": vio.stats.resets, "reinits": vio.stats.reinits, "shocks": vio.stats.shocks,
+                           "init_s": (t_track - t_first) * 1e-9 if t_track is not None and t_first is not None
+                           else math.inf, "init_scale_err_pct": math.inf, "gate_scale_err_pct": math.inf,
+                           "drift_pct": math.inf, "reasons": [_reason_at(r, t_first) for r in vio.stats.reasons]}
+    if vio.stats.first_pass is not None:
+        row["gate_scale_err_pct"] = 100.0 * (vio.stats.first_pass.scale - 1.0)
+    if len(est) > 10 and t_track is not None:
+        E, G, T = np.array(est), np.array(gt), np.array(t_est)
+        m = (T - t_track) * 1e-9 <= _INIT_SPAN_S
+        d_gt = float(np.sum(np.linalg.norm(np.diff(G[m], axis=0), axis=1)))
+        if d_gt > 1.0:
+            row["init_scale_err_pct"] = 100.0 * (float(np.sum(np.linalg.norm(np.diff(E[m], axis=0), axis=1))) / d_gt
+                                                 - 1.0)
+        row["drift_pct"] = drift(E, G).drift_pct
+    return row
+
+
+_INIT_SPAN_S = 2.0  # the span after the first TRACKING over which the initial scale is measured against the truth
+
+
+def _takeoff_flights(root: Path, accels: list[float], seeds: int, duration: float) -> list[Path]:
+    """Simulated take-offs (cached under ``root``): 3 s hover, then ``accel`` to 10 m/s, a 1 g stop and 3 s of hover
+    at the end; a consumer IMU without an accelerometer calibration, 640x512 at 20 Hz, 70 m (the independent
+    flights' sensors and altitude)."""
+    from mapbuild.simulate import run as simulate
+    from mapbuild.synthmap import SynthMapConf
+    from mapbuild.synthmap import run as synth_map
+
+    root.mkdir(parents=True, exist_ok=True)
+    ortho = root / "map1200.tif"
+    if not ortho.exists():
+        synth_map(SynthMapConf(size_m=1200, gsd=0.5, seed=1), ortho)
+    out = []
+    for seed in range(seeds):
+        for accel in accels:
+            name = f"takeoff_a{accel:g}_s{seed}_{int(duration)}s"
+            conf = {"trajectory": {"pattern": "random", "altitude_m": 70.0, "speed_mps": 10.0, "duration_s": duration,
+                                   "start_hover_s": 3.0, "start_accel_mps2": accel, "end_hover_s": 3.0,
+                                   "end_decel_mps2": 9.8},
+                    "dynamics": {"heading": "track"},
+                    "camera": {"image_format": "jpg", "rate_hz": 20.0},
+                    "imu": {"grade": "consumer", "accel_calibration": False}, "seed": seed}
+            print(f"  simulating {name} (cached)", flush=True)
+            out.append(Path(simulate(conf, ortho, root / name)))
+    return out
+
+
+def _print_takeoff(rows: list[dict[str, Any]]) -> None:
+    cols = ["flight", "accel", "seed", "init_s", "init_scale_err_pct", "gate_scale_err_pct", "reinits", "shocks",
+            "resets", "drift_pct"]
+    print(" | ".join(f"{c:>20}" if c == "flight" else f"{c:>10}" for c in cols))
+    for r in rows:
+        cells = [f"{r.get(c, ''):>20}" if c == "flight" else
+                 (f"{r.get(c):>10.2f}" if isinstance(r.get(c), float) else f"{r.get(c, '')!s:>10}") for c in cols]
+        print(" | ".join(cells))
+    print(f"init_scale_err_pct: the estimated over the true path length over the {_INIT_SPAN_S:g} s after the first "
+          "tracking; gate_scale_err_pct: the flow check's own estimate then (runtime/vio/flowcheck.py). Its "
+          "thresholds come from measured noise (GateConf) and were checked on the independent flights (dusk, "
+          "consumer IMU, no calibration) as well as on these simulated ones, not chosen on the simulated ones.")
+    for r in rows:
+        for why in r.get("reasons", []):
+            print(f"  {r['flight']}: {why}")
+
+
 def _print(rows: list[dict[str, Any]]) -> None:
     cols = ["flight", "route", "condition", "grade", "calib", "alt_m", "mode", "dist_m", "drift_pct", "final_pct",
             "scale_pct", "local_scale_pct", "resets", "diverged", "target", "res_med_px", "res_max_px", "res_thr_px",
@@ -521,7 +610,28 @@ def main(argv: list[str] | None = None) -> int:
                     help="measure how far each flight's IMU error exceeds its sensor.yaml model (needs truth)")
     ap.add_argument("--scale-sigma", nargs="+", type=Path, default=[],
                     help="the estimator's own scale sigma along each flight beside its true speed error (--modes)")
+    ap.add_argument("--takeoff", action="store_true",
+                    help="take-off from hover and hard stop: simulated (--takeoff-accels x --seeds) and --flights")
+    ap.add_argument("--takeoff-accels", nargs="+", type=float, default=[1.5, 2.5, 4.0],
+                    help="--takeoff: peak accelerations (m/s^2) from hover of the simulated flights")
     args = ap.parse_args(argv)
+    if args.takeoff:
+        from runtime.flight import Flight
+
+        sims = _takeoff_flights(args.sim_dir, args.takeoff_accels, args.seeds or 2, args.duration or 40.0)
+        rows = []
+        for path in sims + list(args.flights):
+            fl = Flight.open(path)
+            traj = ((fl.metadata or {}).get("config") or {}).get("trajectory") or {}
+            row = takeoff_row(fl, conf_for_flight(make_conf(args.preset, args.conf), fl))
+            meta = fl.metadata or {}
+            row.update(flight=path.name, accel=traj.get("start_accel_mps2", "-"),
+                       seed=meta.get("seed", (meta.get("config") or {}).get("seed", "-")))
+            rows.append(row)
+            print(f"  {path.name}: init {row['init_s']:.1f} s, scale {row['init_scale_err_pct']:+.1f} %, "
+                  f"resets {row['resets']}", flush=True)
+        _print_takeoff(rows)
+        return 0
     if args.scale_sigma:
         print("speed error and the window's marginal sigma of the speed, at keyframes (see scale_observability)")
         print(f"{'flight':>40} | {'mode':>5} | {'t_s':>6} | {'speed_err_%':>11} | {'sigma_%':>7}")

@@ -3,14 +3,18 @@
 ``foundloc run --mavlink URL`` calls :meth:`MavlinkOutput.send` once per output row; this module decides
 what the autopilot sees:
 
-- Fix validity. A row is a fix when its status is ``aligned``, or when it is ``lost``/``dead_reckoning``
-  no longer than ``max_dead_reckoning_s`` after the last aligned row (the EKF keeps propagating on VIO,
-  and its covariance grows meanwhile), and its horizontal accuracy is within ``max_horizontal_std_m``.
-  Otherwise GPS_INPUT reports ``fix_type`` NO_FIX (the autopilot stops fusing it and can fail over) and
-  vision output sends nothing (a vision message cannot say "no fix").
-- Accuracy from the EKF covariance: ``horiz_accuracy = sqrt(std_e^2 + std_n^2)`` (the 1-sigma radial
-  error, never optimistic for either axis), ``hdop = horiz_accuracy / uere_m``; vision messages carry
-  the variances in their covariance field.
+- Fix validity. A row is a fix only when its status is ``aligned``, its position and standard deviations
+  are finite, its radial std is within ``max_horizontal_std_m``, and its protection level, when it has one,
+  is finite. ``lost`` is never a fix, from its first row: the fusion or its integrity monitor says so when
+  the position is in doubt, and a doubted position fused even briefly can pull the autopilot's EKF off
+  with no sign of it. ``dead_reckoning`` (not yet anchored to the map) is never a fix either. Otherwise
+  GPS_INPUT reports ``fix_type`` NO_FIX (the autopilot stops fusing it and can fail over) and vision
+  output sends nothing (a vision message cannot say "no fix").
+- Accuracy: ``horiz_accuracy`` is the row's horizontal protection level ``hpl_m`` (a radius the error is
+  not expected to exceed) when it has one, else the EKF's 1-sigma radial error ``sqrt(std_e^2 + std_n^2)``
+  (never optimistic for either axis). ``hdop = sqrt(std_e^2 + std_n^2) / uere_m`` in both cases, so HDOP
+  keeps one meaning whether or not rows carry a protection level; vision messages carry the variances in
+  their covariance field.
 - Rate: at most ``rate_hz`` messages per second of *measurement* time (so a replay faster than real
   time is limited like the flight); a change of fix validity is sent at once.
 - A ``HEARTBEAT`` per second of wall time, so routers (mavlink-router, MAVProxy) forward to us.
@@ -26,6 +30,7 @@ from typing import Any
 
 from runtime.errors import ConfigError
 from runtime.geo import LocalENU
+from runtime.output import TrajectoryRow
 from runtime.sources import mavlink_link
 from runtime.types import FixStatus
 
@@ -56,7 +61,6 @@ class OutputMode(enum.Enum):
 @dataclass(frozen=True)
 class MavlinkOutputConf:
     rate_hz: float = 5.0
-    max_dead_reckoning_s: float = 10.0  # fix kept this long after the last aligned row while lost/dead reckoning
     max_horizontal_std_m: float = 100.0  # a worse fix is not a fix
     uere_m: float = 5.0  # user equivalent range error that turns accuracy into an HDOP the autopilot gates on
     satellites_visible: int = 10  # reported with a fix: autopilots' arming checks want >= 6
@@ -100,7 +104,6 @@ class MavlinkOutput:
         self._min_dt_ns = int(round(1e9 / c.rate_hz))
         self._last_sent_ns: int | None = None
         self._last_valid: bool | None = None
-        self._last_aligned_ns: int | None = None
         self._prev_status: FixStatus | None = None
         self._ever_aligned = False
         self._last_heartbeat = -math.inf
@@ -110,18 +113,15 @@ class MavlinkOutput:
         self.counts = {"sent": 0, "rate_limited": 0, "no_fix": 0}
 
     # --- policy ---------------------------------------------------------------------------------------
-    def _is_fix(self, t_ns: int, lat: float, lon: float, std_e: float, std_n: float, status: FixStatus) -> bool:
-        if status is FixStatus.ALIGNED:
-            self._last_aligned_ns = t_ns
+    def _is_fix(self, lat: float, lon: float, std_e: float, std_n: float, status: FixStatus,
+                hpl_m: float | None) -> bool:
+        if status is not FixStatus.ALIGNED:
+            return False
         if not all(math.isfinite(v) for v in (lat, lon, std_e, std_n)):
             return False
-        if math.hypot(std_e, std_n) > self.conf.max_horizontal_std_m:
-            return False
-        if status is FixStatus.ALIGNED:
-            return True
-        if self._last_aligned_ns is None:
-            return False
-        return (t_ns - self._last_aligned_ns) <= self.conf.max_dead_reckoning_s * 1e9
+        if hpl_m is not None and not math.isfinite(hpl_m):
+            return False  # an unbounded protection level: the error could be anything
+        return math.hypot(std_e, std_n) <= self.conf.max_horizontal_std_m
 
     def _limited(self, t_ns: int, valid: bool) -> bool:
         if self._last_sent_ns is None or valid != self._last_valid or t_ns < self._last_sent_ns:
@@ -149,8 +149,10 @@ class MavlinkOutput:
 
     def send(self, t_ns: int, lat: float, lon: float, alt: float | None, std_e: float, std_n: float,
              status: FixStatus | str, velocity: tuple[float, float, float] | None = None, *,
-             std_u: float | None = None, velocity_std: float | None = None, heading_deg: float | None = None) -> bool:
-        """Report one output row. ``alt`` metres above MSL (None: unknown), ``velocity`` ENU m/s.
+             std_u: float | None = None, velocity_std: float | None = None, heading_deg: float | None = None,
+             hpl_m: float | None = None) -> bool:
+        """Report one output row. ``alt`` metres above MSL (None: unknown), ``velocity`` ENU m/s, ``hpl_m`` the
+        row's horizontal protection level (None: not computed).
 
         Returns True when a message was sent, False when the rate limit (or, in vision mode, the lack of a
         fix) held it back.
@@ -159,7 +161,7 @@ class MavlinkOutput:
         t_ns = int(t_ns)
         realigned = st is FixStatus.ALIGNED and self._ever_aligned and self._prev_status is not FixStatus.ALIGNED
         self._prev_status = st
-        valid = self._is_fix(t_ns, lat, lon, std_e, std_n, st)
+        valid = self._is_fix(lat, lon, std_e, std_n, st, hpl_m)
         if realigned and valid:
             self.reset_counter = (self.reset_counter + 1) % 256  # the position jumps: let the EKF reset, not reject
         self._ever_aligned |= st is FixStatus.ALIGNED
@@ -170,7 +172,8 @@ class MavlinkOutput:
         if not valid:
             self.counts["no_fix"] += 1
         if self.mode is OutputMode.GPS_INPUT:
-            self._gps_input(t_ns, lat, lon, alt, std_e, std_n, valid, velocity, std_u, velocity_std, heading_deg)
+            self._gps_input(t_ns, lat, lon, alt, std_e, std_n, valid, velocity, std_u, velocity_std, heading_deg,
+                            hpl_m)
         else:
             if not valid:
                 self._last_valid = valid
@@ -181,9 +184,13 @@ class MavlinkOutput:
         self.counts["sent"] += 1
         return True
 
+    def send_row(self, r: TrajectoryRow) -> bool:
+        """:meth:`send` of one output row, altitude unknown (the ``foundloc run --mavlink`` sink)."""
+        return self.send(r.t_ns, r.lat, r.lon, None, r.std_e, r.std_n, r.status, hpl_m=r.hpl_m)
+
     def _gps_input(self, t_ns: int, lat: float, lon: float, alt: float | None, std_e: float, std_n: float,
                    valid: bool, velocity: tuple[float, float, float] | None, std_u: float | None,
-                   velocity_std: float | None, heading_deg: float | None) -> None:
+                   velocity_std: float | None, heading_deg: float | None, hpl_m: float | None) -> None:
         c = self.conf
         week, week_ms = gps_week_ms(t_ns if _looks_like_unix_ns(t_ns) else time.time_ns())
         if not valid:
@@ -191,7 +198,8 @@ class MavlinkOutput:
             self.conn.mav.gps_input_send(t_ns // 1000, c.gps_id, flags, week_ms, week, GPS_FIX_TYPE_NO_FIX,
                                          0, 0, 0.0, 99.99, 99.99, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, 0)
             return
-        h_acc = math.hypot(std_e, std_n)
+        h_std = math.hypot(std_e, std_n)
+        h_acc = h_std if hpl_m is None else float(hpl_m)
         v_acc = c.vertical_std_m if std_u is None else float(std_u)
         flags = 0
         if alt is None or not math.isfinite(alt):
@@ -211,7 +219,7 @@ class MavlinkOutput:
         self.conn.mav.gps_input_send(
             t_ns // 1000, c.gps_id, flags, week_ms, week, GPS_FIX_TYPE_3D_FIX,
             int(round(lat * 1e7)), int(round(lon * 1e7)), float(alt),
-            h_acc / c.uere_m, v_acc / c.uere_m, vn, ve, vd,
+            h_std / c.uere_m, v_acc / c.uere_m, vn, ve, vd,
             0.0 if velocity_std is None else float(velocity_std), h_acc, v_acc, c.satellites_visible, yaw_cdeg)
 
     def _vision(self, t_ns: int, lat: float, lon: float, alt: float | None, std_e: float, std_n: float,

@@ -1,6 +1,9 @@
 """Runtime outputs (``../shared/docs/flight-format.md``): ``trajectory.csv``, ``trajectory.tum``, ``run.json``,
 and the reader of external retrievals (``foundloc run --retrievals FILE``).
 
+``trajectory.csv`` ends with the optional ``hpl_m`` column (horizontal protection level, empty when not
+computed); :func:`read_trajectory` reads files with and without it.
+
 Writers are incremental: rows are flushed to the OS at least every ``flush_every_s`` of wall time, so a
 killed process loses at most that much (the OS keeps what was flushed even on SIGKILL). ``run.json`` is
 written at the start (configuration) and replaced atomically at the end (timings, counts), so it is
@@ -11,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import io
 import json
 import math
 import os
@@ -28,7 +32,9 @@ from runtime.types import FixStatus
 TRAJECTORY_CSV = "trajectory.csv"
 TRAJECTORY_TUM = "trajectory.tum"
 RUN_JSON = "run.json"
-TRAJECTORY_COLUMNS = ("timestamp_ns", "latitude", "longitude", "easting", "northing", "std_e", "std_n", "status")
+# The contract's columns, then the optional ones: new columns only ever go at the end, so old files stay readable.
+TRAJECTORY_REQUIRED = ("timestamp_ns", "latitude", "longitude", "easting", "northing", "std_e", "std_n", "status")
+TRAJECTORY_COLUMNS = (*TRAJECTORY_REQUIRED, "hpl_m")
 
 
 @dataclass(frozen=True)
@@ -43,6 +49,7 @@ class TrajectoryRow:
     status: FixStatus
     z: float = 0.0
     q_xyzw: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)  # R_map_body
+    hpl_m: float | None = None  # horizontal protection level (m); None: not computed
 
 
 class TrajectoryWriter:
@@ -90,9 +97,10 @@ class TrajectoryWriter:
 
     def write(self, r: TrajectoryRow) -> None:
         qx, qy, qz, qw = r.q_xyzw
+        hpl = "" if r.hpl_m is None else f"{r.hpl_m:.3f}"
         self._queue(
             f"{r.t_ns},{r.lat:.9f},{r.lon:.9f},{r.easting:.3f},{r.northing:.3f},{r.std_e:.3f},{r.std_n:.3f},"
-            f"{r.status.value}\n",
+            f"{r.status.value},{hpl}\n",
             f"{r.t_ns / 1e9:.9f} {r.easting:.4f} {r.northing:.4f} {r.z:.4f} {qx:.7f} {qy:.7f} {qz:.7f} {qw:.7f}\n",
         )
         self.rows += 1
@@ -169,7 +177,7 @@ def _jsonable(o: Any) -> Any:
 
 @dataclass(frozen=True)
 class Trajectory:
-    """``trajectory.csv`` read back (for ``foundloc eval``)."""
+    """``trajectory.csv`` read back (for ``foundloc eval`` and the GIS copies)."""
 
     t_ns: NDArray[np.int64]
     lat: NDArray[np.float64]
@@ -177,35 +185,47 @@ class Trajectory:
     en: NDArray[np.float64]  # (N, 2) map CRS
     std: NDArray[np.float64]  # (N, 2)
     status: list[FixStatus]
+    hpl_m: NDArray[np.float64]  # (N,) NaN where the row has none (always, for a file without the column)
 
 
 def read_trajectory(path: Path) -> Trajectory:
-    """Parse ``trajectory.csv``; a truncated last line (a killed run) is ignored."""
+    """Parse ``trajectory.csv``, with or without the optional ``hpl_m`` column (columns after the known ones are
+    ignored). A last line without its newline, or malformed, is a killed run's partial row and is ignored:
+    cut inside the last column it would still parse, to a wrong value."""
     if not path.is_file():
         raise FlightFormatError(path, "no trajectory.csv here", hint="pass the --out folder of `foundloc run`")
-    t, lat, lon, en, std, st = [], [], [], [], [], []
     with open(path, newline="", encoding="utf-8") as f:
-        rows = list(csv.reader(f))
-    if not rows or [c.strip() for c in rows[0]] != list(TRAJECTORY_COLUMNS):
-        raise FlightFormatError(path, f"header must be {','.join(TRAJECTORY_COLUMNS)}", line=1)
+        text = f.read()
+    rows = list(csv.reader(io.StringIO(text)))
+    header = [c.strip() for c in rows[0]] if rows else []
+    if header[: len(TRAJECTORY_REQUIRED)] != list(TRAJECTORY_REQUIRED):
+        raise FlightFormatError(path, f"header must start with {','.join(TRAJECTORY_REQUIRED)}", line=1)
+    if len(rows) > 1 and not text.endswith("\n"):
+        rows.pop()
+    k_hpl = header.index("hpl_m") if "hpl_m" in header[len(TRAJECTORY_REQUIRED):] else None
+    t, pos, st, hpl = [], [], [], []  # pos: lat, lon, easting, northing, std_e, std_n
     for i, row in enumerate(rows[1:], start=2):
-        if len(row) != len(TRAJECTORY_COLUMNS):
-            if i == len(rows):
-                break  # a partial final line
-            raise FlightFormatError(path, f"expected {len(TRAJECTORY_COLUMNS)} fields, got {len(row)}", line=i)
         try:
-            t.append(int(row[0]))
-            lat.append(float(row[1]))
-            lon.append(float(row[2]))
-            en.append((float(row[3]), float(row[4])))
-            std.append((float(row[5]), float(row[6])))
-            st.append(FixStatus(row[7].strip()))
+            if len(row) != len(header):
+                raise ValueError(f"expected {len(header)} fields, got {len(row)}")
+            parsed = (int(row[0]), [float(c) for c in row[1:7]], FixStatus(row[7].strip()), _optional(row, k_hpl))
         except ValueError as exc:
             if i == len(rows):
-                break
+                break  # a partial final line
             raise FlightFormatError(path, f"malformed row: {exc}", line=i) from None
-    return Trajectory(np.array(t, np.int64), np.array(lat), np.array(lon),
-                      np.array(en, float).reshape(-1, 2), np.array(std, float).reshape(-1, 2), st)
+        t.append(parsed[0])
+        pos.append(parsed[1])
+        st.append(parsed[2])
+        hpl.append(parsed[3])
+    p = np.array(pos, float).reshape(-1, 6)
+    return Trajectory(np.array(t, np.int64), p[:, 0].copy(), p[:, 1].copy(), p[:, 2:4].copy(), p[:, 4:6].copy(), st,
+                      np.array(hpl, float))
+
+
+def _optional(row: list[str], k: int | None) -> float:
+    """An optional numeric cell: NaN when empty or the file has no such column."""
+    cell = row[k].strip() if k is not None else ""
+    return float(cell) if cell else math.nan
 
 
 # --- external retrievals --------------------------------------------------------------------------------

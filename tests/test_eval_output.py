@@ -55,7 +55,7 @@ def test_trajectory_roundtrip_and_partial_last_line(tmp_path: Path) -> None:
             w.write(TrajectoryRow(i * 10, 46.0 + i * 1e-5, 7.0, 1000.0 + i, 2000.0, 3.0, 4.0,
                                   FixStatus.ALIGNED if i else FixStatus.DEAD_RECKONING, z=80.0))
     text = (tmp_path / "trajectory.csv").read_text()
-    assert text.splitlines()[0] == "timestamp_ns,latitude,longitude,easting,northing,std_e,std_n,status"
+    assert text.splitlines()[0] == "timestamp_ns,latitude,longitude,easting,northing,std_e,std_n,status,hpl_m"
     (tmp_path / "trajectory.csv").write_text(text + "50,46.0,7.0,100")  # a killed writer's partial line
     tr = read_trajectory(tmp_path / "trajectory.csv")
     assert len(tr.t_ns) == 5 and tr.status[0] is FixStatus.DEAD_RECKONING and tr.en[4, 0] == 1004.0
@@ -65,6 +65,41 @@ def test_trajectory_roundtrip_and_partial_last_line(tmp_path: Path) -> None:
     bad.write_text("timestamp_ns,latitude,longitude,easting,northing,std_e,std_n,status\n1,2,3\n4,5,6,7,8,9,1,x\n")
     with pytest.raises(FlightFormatError, match="bad.csv:2"):
         read_trajectory(bad)
+
+
+def test_trajectory_with_and_without_protection_level(tmp_path: Path) -> None:
+    with TrajectoryWriter(tmp_path) as w:
+        for i, hpl in enumerate((None, 12.25, None, 30.5)):
+            w.write(TrajectoryRow(1_700_041_000_000_000_000 + i * 10, 46.0, 7.0 + i * 1e-5, 1000.0 + i, 2000.0, 3.0,
+                                  4.0, FixStatus.ALIGNED, hpl_m=hpl))
+    lines = (tmp_path / "trajectory.csv").read_text().splitlines()
+    assert lines[0].endswith(",status,hpl_m") and lines[1].endswith(",aligned,") and lines[2].endswith(",12.250")
+    new = read_trajectory(tmp_path / "trajectory.csv")
+    assert np.isnan(new.hpl_m[[0, 2]]).all() and new.hpl_m[[1, 3]].tolist() == [12.25, 30.5]
+    # a file of an older run: no hpl_m column at all, the other columns unchanged
+    old = tmp_path / "old.csv"
+    old.write_text("\n".join(",".join(line.split(",")[:8]) for line in lines) + "\n")
+    tr = read_trajectory(old)
+    assert tr.t_ns.tolist() == new.t_ns.tolist() and np.array_equal(tr.en, new.en) and np.array_equal(tr.lon, new.lon)
+    assert tr.status == new.status and len(tr.hpl_m) == 4 and np.isnan(tr.hpl_m).all()
+    # columns after the known ones (a later optional addition) are ignored; CRLF is accepted
+    ext = tmp_path / "ext.csv"
+    ext.write_text("\r\n".join(line + ",x" for line in lines) + "\r\n")
+    assert read_trajectory(ext).hpl_m[1] == 12.25 and len(read_trajectory(ext).t_ns) == 4
+
+
+def test_trajectory_cut_inside_the_last_column_is_dropped(tmp_path: Path) -> None:
+    """A killed writer's last line can end inside ``hpl_m`` and still parse (``12.250`` cut to ``12``): without
+    its newline it is not a row."""
+    with TrajectoryWriter(tmp_path) as w:
+        for i in range(3):
+            w.write(TrajectoryRow(i * 10, 46.0, 7.0, 1000.0, 2000.0, 3.0, 4.0, FixStatus.ALIGNED, hpl_m=12.25))
+    path = tmp_path / "trajectory.csv"
+    path.write_text(path.read_text()[: -len("250\n")])
+    tr = read_trajectory(path)
+    assert tr.t_ns.tolist() == [0, 10] and tr.hpl_m.tolist() == [12.25, 12.25]
+    path.write_text(path.read_text() + "250\n")  # the same line complete
+    assert read_trajectory(path).hpl_m.tolist() == [12.25] * 3
 
 
 def test_run_json_atomic(tmp_path: Path) -> None:

@@ -33,7 +33,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     # configuration machinery (dataclass <-> dict, presets merged over defaults) and the camera model
     ("config", ("runtime.config", "runtime.camera")),
     # file formats the product reads and writes: flights, map packs, runtime outputs, pure metrics
-    ("formats", ("runtime.flight", "runtime.pack", "runtime.output", "runtime.eval")),
+    ("formats", ("runtime.flight", "runtime.pack", "runtime.output", "runtime.gis", "runtime.eval")),
     # the stages, each on its own: features, visual-inertial odometry, sensor sources
     ("stages", ("runtime.features", "runtime.vio", "runtime.sources")),
     # place recognition: features + pack -> ranked tiles

@@ -23,7 +23,9 @@ from runtime.mavlink_out import (
     OutputMode,
     gps_week_ms,
 )
+from runtime.output import TrajectoryRow
 from runtime.sources import mavlink_link
+from runtime.types import FixStatus
 
 T0 = 1_765_000_000_000_000_000  # Unix ns (December 2025)
 ROW_DT = 1_000_000_000 // 24  # camera-rate rows
@@ -95,12 +97,9 @@ def test_gps_input_fields_rate_and_no_fix(endpoint: Endpoint) -> None:
     assert hb and all(m.get_srcComponent() == mavlink_link.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY for m in hb)
 
     by_t = {r["t_ns"] // 1000: r for r in rows}
-    last_aligned = None
     expected_valid = {}
-    for r in rows:  # the policy, restated: fix while aligned and up to 10 s after the last aligned row
-        if r["status"] == "aligned":
-            last_aligned = r["t_ns"]
-        expected_valid[r["t_ns"] // 1000] = last_aligned is not None and r["t_ns"] - last_aligned <= 10e9
+    for r in rows:  # the policy, restated: a fix exactly while aligned, never while lost
+        expected_valid[r["t_ns"] // 1000] = r["status"] == "aligned"
     prev = None
     for m in gps:
         r = by_t[m.time_usec]
@@ -131,13 +130,17 @@ def test_gps_input_fields_rate_and_no_fix(endpoint: Endpoint) -> None:
     fixes = [m for m in gps if m.fix_type == GPS_FIX_TYPE_3D_FIX]
     no_fix = [m for m in gps if m.fix_type == GPS_FIX_TYPE_NO_FIX]
     assert no_fix and fixes
-    # Loss of fix exactly at 18 s (10 s after the last aligned row at 8 s), regained at 20 s.
-    first_no_fix_s = (no_fix[0].time_usec * 1000 - T0) / 1e9
-    assert 18.0 < first_no_fix_s <= 18.0 + ROW_DT / 1e9
+    # Loss of fix on the first lost row (8 s), whatever the rate limit, and no fix until aligned again at 20 s.
+    first_lost = next(r["t_ns"] for r in rows if r["status"] == "lost")
+    assert no_fix[0].time_usec == first_lost // 1000 and 8.0 <= (first_lost - T0) / 1e9 < 8.0 + ROW_DT / 1e9
+    assert all(by_t[m.time_usec]["status"] == "lost" for m in no_fix)
     regained = [m for m in fixes if m.time_usec > no_fix[-1].time_usec][0]
     assert (regained.time_usec * 1000 - T0) / 1e9 == pytest.approx(20.0, abs=ROW_DT / 1e9)
-    span_s = (fixes[-1].time_usec - fixes[0].time_usec) / 1e6
-    assert 4.0 < (len(fixes) - 2) / (span_s - 2.0) <= 5.0  # rate limit honoured and not starved
+    before = [m for m in fixes if m.time_usec < no_fix[0].time_usec]
+    after = [m for m in fixes if m.time_usec >= regained.time_usec]
+    for period in (before, after):
+        span_s = (period[-1].time_usec - period[0].time_usec) / 1e6
+        assert 4.0 < (len(period) - 1) / span_s <= 5.0  # rate limit honoured and not starved
 
 
 def test_gps_input_no_fix_before_alignment_and_when_inaccurate(endpoint: Endpoint) -> None:
@@ -153,6 +156,58 @@ def test_gps_input_no_fix_before_alignment_and_when_inaccurate(endpoint: Endpoin
     assert g[0].ignore_flags == 255
     assert g[1].ignore_flags == IGNORE_ALT | 4 | 128 | IGNORE_VEL_HORIZ | IGNORE_VEL_VERT | IGNORE_SPEED_ACCURACY
     assert g[1].horiz_accuracy == pytest.approx(math.hypot(3.0, 3.0), rel=1e-6)
+
+
+def test_lost_is_no_fix_at_once_and_protection_level_is_the_accuracy(endpoint: Endpoint) -> None:
+    out = MavlinkOutput(endpoint.url, OutputMode.GPS_INPUT, rate_hz=5.0)
+    ms = 1_000_000
+    sent = [
+        out.send(T0, LAT0, LON0, 250.0, 3.0, 4.0, "aligned", hpl_m=12.5),
+        out.send(T0 + 10 * ms, LAT0, LON0, 250.0, 3.0, 4.0, "lost", hpl_m=12.5),  # 10 ms later, same accuracy
+        out.send(T0 + 20 * ms, LAT0, LON0, 250.0, 3.0, 4.0, "dead_reckoning"),
+        out.send(T0 + 30 * ms, LAT0, LON0, 250.0, 3.0, 4.0, "aligned"),  # no protection level computed
+        out.send(T0 + 40 * ms, LAT0, LON0, 250.0, 3.0, 4.0, "aligned", hpl_m=math.inf),  # unbounded
+    ]
+    out.close()
+    assert sent == [True, True, False, True, True]  # validity changes go out at once; same validity is rate limited
+    endpoint.drain(4)
+    g = endpoint.of("GPS_INPUT")
+    assert [m.fix_type for m in g] == [GPS_FIX_TYPE_3D_FIX, GPS_FIX_TYPE_NO_FIX, GPS_FIX_TYPE_3D_FIX,
+                                       GPS_FIX_TYPE_NO_FIX]
+    assert [m.time_usec for m in g] == [T0 // 1000, (T0 + 10 * ms) // 1000, (T0 + 30 * ms) // 1000,
+                                        (T0 + 40 * ms) // 1000]
+    assert g[0].horiz_accuracy == pytest.approx(12.5, rel=1e-6)  # the protection level, not the 5 m radial std
+    assert g[0].hdop == pytest.approx(5.0 / 5.0, rel=1e-6)  # hdop stays the 1-sigma radial std / UERE
+    assert g[1].lat == 0 and g[1].satellites_visible == 0 and g[1].ignore_flags == 255
+    assert g[2].horiz_accuracy == pytest.approx(5.0, rel=1e-6) and g[2].hdop == pytest.approx(1.0, rel=1e-6)
+    assert out.counts == {"sent": 4, "rate_limited": 1, "no_fix": 2}
+
+
+def test_output_rows_carry_their_protection_level(endpoint: Endpoint) -> None:
+    """The ``foundloc run --mavlink`` sink: a trajectory row's ``hpl_m`` is the accuracy the autopilot gets."""
+    out = MavlinkOutput(endpoint.url, OutputMode.GPS_INPUT, rate_hz=5.0)
+    rows = [TrajectoryRow(T0 + k * 300_000_000, LAT0, LON0, 0.0, 0.0, 6.0, 8.0, st, hpl_m=hpl)
+            for k, (st, hpl) in enumerate([(FixStatus.ALIGNED, 42.0), (FixStatus.ALIGNED, None),
+                                           (FixStatus.LOST, 42.0)])]
+    assert [out.send_row(r) for r in rows] == [True, True, True]
+    out.close()
+    endpoint.drain(3)
+    g = endpoint.of("GPS_INPUT")
+    assert [m.fix_type for m in g] == [GPS_FIX_TYPE_3D_FIX, GPS_FIX_TYPE_3D_FIX, GPS_FIX_TYPE_NO_FIX]
+    assert [m.horiz_accuracy for m in g[:2]] == pytest.approx([42.0, 10.0], rel=1e-6)
+    assert [m.hdop for m in g[:2]] == pytest.approx([2.0, 2.0], rel=1e-6)
+    assert all(m.ignore_flags & IGNORE_ALT for m in g[:2])  # the runtime's rows carry no altitude
+
+
+def test_vision_sends_nothing_for_lost_rows(endpoint: Endpoint) -> None:
+    out = MavlinkOutput(endpoint.url, OutputMode.VISION_POSITION_ESTIMATE, rate_hz=5.0)
+    ms = 1_000_000
+    sent = [out.send(T0 + k * 300 * ms, LAT0, LON0, 250.0, 3.0, 4.0, status)
+            for k, status in enumerate(("aligned", "lost", "lost", "aligned"))]
+    out.close()
+    assert sent == [True, False, False, True]
+    endpoint.drain(3)  # the origin and two estimates
+    assert [m.usec for m in endpoint.of("VISION_POSITION_ESTIMATE")] == [T0 // 1000, (T0 + 900 * ms) // 1000]
 
 
 def test_vision_position_estimate(endpoint: Endpoint) -> None:
@@ -175,7 +230,7 @@ def test_vision_position_estimate(endpoint: Endpoint) -> None:
         assert m.covariance[0] == pytest.approx(r["std_n"] ** 2, rel=1e-5)
         assert m.covariance[6] == pytest.approx(r["std_e"] ** 2, rel=1e-5)
         s = (m.usec * 1000 - T0) / 1e9
-        assert not (18.0 + ROW_DT / 1e9 < s < 20.0 - ROW_DT / 1e9)  # nothing while there is no fix
+        assert r["status"] == "aligned"  # nothing for lost rows
         assert m.reset_counter == (1 if s >= 20.0 - 1e-6 else 0)  # the re-alignment jump resets the EKF
         if prev_t is not None:
             after_gap = m.usec - prev_t > 1_000_000  # the first fix after the no-fix period goes out at once

@@ -81,6 +81,12 @@ def simulate(
                                                            "valid extent; about half the frame's ground "
                                                            "footprint keeps no-data out of the frames.")] = 10.0,
     hover: Annotated[float, typer.Option("--hover", help="Hover this many seconds before flying off.")] = 0.0,
+    takeoff_accel: Annotated[float, typer.Option("--takeoff-accel", help="Peak acceleration (m/s^2) from the "
+                                                                         "--hover to cruise speed.")] = 1.5,
+    end_hover: Annotated[float, typer.Option("--end-hover", help="Stop at the end of the flight and hover this "
+                                                                 "many seconds (0: end at cruise).")] = 0.0,
+    stop_decel: Annotated[float, typer.Option("--stop-decel", help="Peak deceleration (m/s^2) of that stop "
+                                                                   "(9.8: a hard stop).")] = 9.8,
     image_format: Annotated[ImageFormat, typer.Option("--format", help="Frame file format.")] = ImageFormat.PNG,
     no_images: Annotated[bool, typer.Option("--no-images", help="Write sensors and ground truth only.")] = False,
     workers: Annotated[int, typer.Option("--workers", help="Processes rendering frames (same result for any).")] = 1,
@@ -100,7 +106,8 @@ def simulate(
     conf = SimConf(
         trajectory=TrajectoryConf(pattern=pattern, loops=loops, altitude_m=altitude, climb_to_m=climb_to,
                                   speed_mps=speed, duration_s=duration, start_hover_s=hover,
-                                  margin_m=margin),
+                                  start_accel_mps2=takeoff_accel, end_hover_s=end_hover,
+                                  end_decel_mps2=stop_decel, margin_m=margin),
         dynamics=DynamicsConf(heading=heading, wind_mps=wind, gust_mps=gust),
         camera=CameraConf(file=str(camera) if camera else None, width=width, height=height, rate_hz=rate,
                           distortion=(distortion[0], distortion[1], 0.0, 0.0), mount_pitch_deg=mount_pitch,

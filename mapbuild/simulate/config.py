@@ -89,6 +89,10 @@ class TrajectoryConf:
     start_phase: float | None = None  # where on a closed loop to start, 0..1; None: random
     start_hover_s: float = 0.0  # hover this long at the start, then accelerate (VIO initialisation)
     start_accel_mps2: float = 1.5  # peak acceleration from hover to cruise
+    # a stop at the end: at most this deceleration (m/s^2; 1 g ~ a hard stop, the drone pitched back ~45 deg), then
+    # end_hover_s of hover; 0: no stop (the flight ends at cruise)
+    end_hover_s: float = 0.0
+    end_decel_mps2: float = 9.8
 
 
 @dataclass(frozen=True)

@@ -63,6 +63,10 @@ class Dynamics:
         moving = np.flatnonzero(np.linalg.norm(vv, axis=1) > 1.0)
         d0 = vv[moving[0]] if moving.size else np.array([1.0, 0.0])
         self._d0 = d0 / max(float(np.linalg.norm(d0)), 1e-9)
+        # after the last motion (a stop and hover at the end) the heading the drone stopped with
+        d1 = vv[moving[-1]] if moving.size else d0
+        self._d1 = d1 / max(float(np.linalg.norm(d1)), 1e-9)
+        self._t_last_moving = float(tt[moving[-1]]) if moving.size else math.inf
         self.wander = _Sines(np.full((3, 1), math.radians(conf.heading_wander_deg) / math.sqrt(3)),
                              rng.uniform(1 / 120, 1 / 30, (3, 1)), rng.uniform(0, 2 * math.pi, (3, 1)))
 
@@ -77,7 +81,8 @@ class Dynamics:
             v = self.traj.derivative(t, 1)[..., :2]
             # Below 0.5 m/s (hover) the track is undefined: lean on the route's initial direction.
             speed = np.linalg.norm(v, axis=-1, keepdims=True)
-            v = v + self._d0 * np.clip(0.5 - speed, 0.0, None)
+            d = np.where(np.asarray(t)[..., None] > self._t_last_moving, self._d1, self._d0)
+            v = v + d * np.clip(0.5 - speed, 0.0, None)
             return np.arctan2(v[..., 1], v[..., 0])
         return self.heading0 + self.wander(t)[..., 0]
 

@@ -193,3 +193,19 @@ def holed_copy(src: str | Path, dst: str | Path, fraction: float = 0.15, blob_m:
         out.colorinterp = [rasterio.enums.ColorInterp.red, rasterio.enums.ColorInterp.green,
                            rasterio.enums.ColorInterp.blue, rasterio.enums.ColorInterp.alpha]
     return dst
+
+
+def rescaled_copy_upper_left(src: str | Path, dst: str | Path, factor: float) -> Path:
+    """:func:`rescaled_copy` keeping ``src``'s upper-left corner instead of its centre: how a survey's
+    geotransform is scaled when only the pixel size is changed (origin and CRS kept), so that flights
+    rendered from a map scaled that way line up with a pack built from another year scaled the same way."""
+    import rasterio
+    from affine import Affine
+
+    out = rescaled_copy(src, dst, factor)
+    with rasterio.open(src) as ds:
+        x0, y0 = ds.transform.c, ds.transform.f
+    with rasterio.open(out, "r+") as ds:
+        t = ds.transform
+        ds.transform = Affine(t.a, t.b, x0, t.d, t.e, y0)
+    return out

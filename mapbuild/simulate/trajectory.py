@@ -229,6 +229,21 @@ def _hover_start(xy: F64, hover_s: float, accel: float, v: float) -> F64:
     return np.stack([np.interp(tau, grid, xy[:, 0]), np.interp(tau, grid, xy[:, 1])], axis=1)
 
 
+def _hover_end(xy: F64, hover_s: float, decel: float, v: float) -> F64:
+    """Re-time a constant-speed route of the same duration so that it ends with a smooth (quintic) stop of peak
+    deceleration ``decel`` and ``hover_s`` of hover where the stop brought it."""
+    ramp_s = max(1.875 * v / decel, 0.2)
+    tt = np.arange(len(xy)) * _DT
+    t_stop = tt[-1] - hover_s - ramp_s
+    if t_stop <= 0:
+        raise ConfigError("--end-hover", f"the flight ({tt[-1]:.1f} s) is too short for a {ramp_s:.1f} s stop and "
+                                         f"{hover_s:g} s of hover")
+    speed = v * (1.0 - _smoothstep5((tt - t_stop) / ramp_s))
+    tau = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * _DT)]) / v  # route time reached
+    grid = tt
+    return np.stack([np.interp(tau, grid, xy[:, 0]), np.interp(tau, grid, xy[:, 1])], axis=1)
+
+
 def _smoothstep5(x: F64) -> F64:
     x = np.clip(x, 0.0, 1.0)
     return x * x * x * (10 - 15 * x + 6 * x * x)
@@ -307,14 +322,21 @@ def build(conf: TrajectoryConf, area: Area, footprint_m: float, rng: np.random.G
         full = np.vstack([pre, path, post])
         xy = gaussian_filter1d(full, conf.smoothing_s / _DT, axis=0, mode="nearest")[pad: pad + len(path)]
     if conf.start_hover_s > 0:
+        if conf.start_accel_mps2 <= 0:
+            raise ConfigError("--takeoff-accel", f"{conf.start_accel_mps2} m/s^2 must be positive")
         xy = _hover_start(xy, conf.start_hover_s, conf.start_accel_mps2, v)
-        info["start_hover_s"] = conf.start_hover_s
+        info.update(start_hover_s=conf.start_hover_s, start_accel_mps2=conf.start_accel_mps2)
     t = np.arange(len(xy)) * _DT
     if conf.duration_s is not None:
         keep = t <= conf.duration_s + 1e-9
         t, xy = t[keep], xy[keep]
     if len(t) < 12:
         raise ConfigError("--duration", "the flight would be shorter than 0.6 s")
+    if conf.end_hover_s > 0:
+        if conf.end_decel_mps2 <= 0:
+            raise ConfigError("--stop-decel", f"{conf.end_decel_mps2} m/s^2 must be positive")
+        xy = _hover_end(xy, conf.end_hover_s, conf.end_decel_mps2, v)
+        info.update(end_hover_s=conf.end_hover_s, end_decel_mps2=conf.end_decel_mps2)
     T = float(t[-1])
     z = np.full(len(t), float(conf.altitude_m))
     if conf.climb_to_m is not None and conf.climb_to_m != conf.altitude_m:

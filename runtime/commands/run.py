@@ -19,7 +19,9 @@ bag's NavSatFix ground truth is written to ``OUT/truth`` (a flight folder with o
 (:mod:`runtime.sources.live`). It runs until the camera ends, ``--max-frames`` / ``--max-duration-s``, or Ctrl-C
 / SIGTERM, which finish the outputs (``run.json`` says ``interrupted``).
 
-Writes ``OUT/trajectory.csv``, ``OUT/trajectory.tum`` and ``OUT/run.json`` (../shared/docs/flight-format.md).
+Writes ``OUT/trajectory.csv``, ``OUT/trajectory.tum`` and ``OUT/run.json`` (../shared/docs/flight-format.md),
+and when the run ends the track for GIS tools, ``OUT/trajectory.geojson`` and ``OUT/trajectory.gpx``
+(:mod:`runtime.gis`).
 A finished run with the same resolved configuration is not redone unless ``--overwrite``.
 """
 
@@ -40,6 +42,7 @@ import typer
 from runtime.cli_common import OnnxOpt, OverwriteOpt, PacksOpt, error_boundary, option_errors
 from runtime.config import to_dict
 from runtime.errors import ConfigError, ExtractorMismatchError
+from runtime.gis import write_gis
 from runtime.localize.conf import RunConf, pipeline_conf, read_conf_file, resolve_run_conf
 from runtime.localize.fusion import Baseline
 from runtime.localize.pack_choice import PackCandidates, PackRequest, choose_pack, pack_candidates
@@ -338,8 +341,8 @@ def _run(o: RunOptions, out: Path, conf: RunConf, found: PackCandidates, spec: S
     if o.mavlink is not None:
         from runtime.mavlink_out import MavlinkOutput
 
-        link = mav = MavlinkOutput(o.mavlink, o.mavlink_mode, o.mavlink_rate)
-        sinks.append(lambda r: mav.send(r.t_ns, r.lat, r.lon, None, r.std_e, r.std_n, r.status))
+        link = MavlinkOutput(o.mavlink, o.mavlink_mode, o.mavlink_rate)
+        sinks.append(link.send_row)
     try:
         with _stop_on_sigterm(spec.live) as stop:
             doc = run_pipeline(conf, RunInputs(chosen, o.flight, out, o.retrievals, source=spec), progress=say,
@@ -349,6 +352,10 @@ def _run(o: RunOptions, out: Path, conf: RunConf, found: PackCandidates, spec: S
             link.close()
     if link is not None:
         typer.echo(f"mavlink {o.mavlink}: {link.counts}")
+    try:
+        write_gis(out)
+    except OSError as exc:  # the CSV is the record: a full disk costs only its GIS copies (python -m runtime.gis)
+        typer.echo(f"foundloc run: {out}: trajectory.geojson/.gpx not written ({exc.strerror or exc})", err=True)
     rtf, ff = doc.get("real_time_factor"), doc.get("first_fix_s")
     lat = doc["timings"].get("frame_latency", {})
     typer.echo(

@@ -169,7 +169,7 @@ def align_window(
     R = np.array([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
     res = q - (p @ R.T + t)
     rms = float(np.sqrt(np.mean(np.sum(res[inl] ** 2, axis=1))))
-    cov = _covariance(p[inl], C[inl], yaw, res[inl], w[inl])
+    cov = fit_covariance(p[inl], C[inl], yaw, res[inl], w[inl])
     extent = _extent(p[inl])
     margin = _margin(hyps, int(inl.sum()), yaw, t, thr, p)
     cnt = int(inl.sum())
@@ -211,7 +211,7 @@ def _irls(
     return yaw, t, inl, w
 
 
-def _covariance(p: F64, C: F64, yaw: float, res: F64, w: F64) -> F64:
+def fit_covariance(p: F64, C: F64, yaw: float, res: F64, w: F64) -> F64:
     """Gauss-Newton covariance of (yaw, t) from per-keyframe VPR covariances, inflated by the residuals.
 
     Inflation by the reduced chi-square (when above 1) keeps the covariance honest when the VPR

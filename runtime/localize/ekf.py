@@ -152,6 +152,10 @@ class PositionEkf:
         c = min(max(float(common_var), 0.0), max(float(np.linalg.eigvalsh(self.P)[0]) - 1e-6, 0.0))
         return self.P - c * np.eye(2), c
 
+    def innovation(self, z: F64, R: F64, common_var: float = 0.0) -> tuple[F64, F64]:
+        """Innovation ``z - x`` and its covariance, as :meth:`update` would test them."""
+        return np.asarray(z, float)[:2] - self.x, self._own(common_var)[0] + np.asarray(R, float)
+
     def nis(self, z: F64, R: F64, common_var: float = 0.0) -> float:
         nu = np.asarray(z, float)[:2] - self.x
         S = self._own(common_var)[0] + np.asarray(R, float)

@@ -45,6 +45,7 @@ from numpy.typing import NDArray
 from runtime.localize.alignment import AlignConf, Alignment, align_window
 from runtime.localize.ekf import Corrector, EkfConf, PositionEkf, blind_std, shift_observation
 from runtime.localize.filtering import FilterConf, FilteredObservation, filter_candidates
+from runtime.localize.integrity import IntegrityConf, IntegrityMonitor, Verdict, protection_level
 from runtime.types import FixStatus, VioStatus
 
 F64 = NDArray[np.float64]
@@ -57,6 +58,17 @@ class HeadingSource(enum.Enum):
     REGISTRATION = "registration"  # the last accepted sub-tile registration, before the track is anchored
     COMPASS = "compass"
     SEARCH = "search"  # none known: several headings tried, the best-scoring kept
+
+
+class LostReason(enum.Enum):
+    """Why a fix was put in doubt (``run.json`` counts them)."""
+
+    REJECTIONS = "rejections"  # consecutive keyframes outside the EKF gate
+    GROSS = "gross-innovation"  # a gross innovation confirmed by a second
+    SUSTAINED = "sustained-innovation"  # the recent innovations together inconsistent
+    DISAGREEMENT = "alignment-disagreement"  # consecutive trusted window alignments off the EKF
+    TAKEOVER = "takeover"  # a distinct hypothesis explains the evidence far better
+    ODOMETRY_RESET = "odometry-reset"  # the odometry restarted in a new frame
 
 
 class Baseline(enum.Enum):
@@ -129,6 +141,8 @@ class FusionConf:
     registration_floor_m: float = 1.5
     blind: BlindConf = field(default_factory=BlindConf)
     drift: DriftConf = field(default_factory=DriftConf)
+    # when a window alignment may anchor the filter and when a fix is in doubt (runtime.localize.integrity)
+    integrity: IntegrityConf = field(default_factory=IntegrityConf)
 
 
 @dataclass(frozen=True)
@@ -138,6 +152,7 @@ class FusedState:
     cov: F64  # (2, 2)
     status: FixStatus
     yaw_map_odom: float | None  # alignment yaw (rad) when anchored
+    hpl_m: float | None = None  # horizontal protection level (runtime.localize.integrity); None: not computed
 
 
 @dataclass
@@ -164,6 +179,7 @@ class FusionCounts:
     gap_rows: int = 0
     longest_camera_gap_ns: int = 0
     updates: dict[str, int] = field(default_factory=lambda: {c.value: 0 for c in Corrector})
+    lost_reasons: dict[str, int] = field(default_factory=lambda: {r.value: 0 for r in LostReason})
     rejections: dict[str, int] = field(default_factory=lambda: {c.value: 0 for c in Corrector})
 
 
@@ -189,6 +205,8 @@ class Fusion:
         self.alignment: Alignment | None = None
         self.ekf: PositionEkf | None = None
         self.window: deque[_Kf] = deque(maxlen=conf.align.window)
+        self.integrity = IntegrityMonitor(conf.integrity, self.stride, math.pi * float(map_radius_m) ** 2, conf.align)
+        self._doubt: deque[tuple[int, bool]] = deque(maxlen=max(conf.integrity.monitor_window, 1))
         self.first_fix_ns: int | None = None
         self._p_last: F64 | None = None
         self._centre = np.asarray(map_centre, float)[:2]
@@ -221,6 +239,7 @@ class Fusion:
         self._gap_extra: F64 | None = None
         self.in_camera_gap = False
         self._gap_marker: tuple[int, int] | None = None
+        self._jumps: deque[tuple[int, F64]] = deque(maxlen=64)  # odometry discontinuities (time, jump)
         if baseline is Baseline.VIO_IP and initial_pose is None:
             raise ValueError("the vio-ip baseline needs the initial pose")
 
@@ -235,7 +254,7 @@ class Fusion:
         stays on the states until the fusion accepts a correction the gap's drift does not share (an
         instant or registration fix, or a re-anchoring: the anchored corrector maps the same odometry)."""
         self.in_camera_gap = False
-        return self._with_gap(self._propagate(t_ns, p_odom, vio_status, cov_odom))
+        return self._with_hpl(self._with_gap(self._propagate(t_ns, p_odom, vio_status, cov_odom)))
 
     def on_camera_gap(self, t_ns: int, p_odom: F64, var_m2: float, since_frame_ns: int) -> FusedState:
         """The state at ``t_ns`` while no camera frame comes, from the odometry's IMU prediction ``p_odom``
@@ -250,7 +269,10 @@ class Fusion:
         self.counts.longest_camera_gap_ns = max(self.counts.longest_camera_gap_ns, int(since_frame_ns))
         self._gap_extra = float(var_m2) * np.eye(2)
         self._gap_marker = None
-        return self._with_gap(self._propagate(t_ns, p_odom))
+        return self._with_hpl(self._with_gap(self._propagate(t_ns, p_odom)))
+
+    def _with_hpl(self, st: FusedState) -> FusedState:
+        return replace(st, hpl_m=protection_level(st.cov, self.conf.integrity.integrity_risk))
 
     def _corrections(self) -> tuple[int, int]:
         c = self.counts
@@ -274,15 +296,16 @@ class Fusion:
         self.counts.frames += 1
         vs = VioStatus.TRACKING if vio_status is None else VioStatus(vio_status)
         dt = max((t_ns - self._t_frame) * 1e-9, 0.0) if self._t_frame is not None else 0.0
-        held = False  # an odometry jump: the position is held and the missed motion counts as error
+        held = False  # an odometry jump: no motion this frame, and the missed motion counts as error
         if self._p_last is None:
             self._p_last = p
             if self.baseline is Baseline.VIO_IP and self.ekf is None:
                 self._start_vio_ip(p)
         elif float(np.linalg.norm(p[:2] - self._p_last[:2])) > self.conf.blind.max_speed_mps * max(dt, 0.05) + 1.0:
-            held, p = True, self._p_last
+            held = True
             self.counts.odometry_jumps += 1
-        d = p - self._p_last
+            self._on_jump(t_ns, p - self._p_last)
+        d = np.zeros(3) if held else p - self._p_last
         self._p_last = p
         visual = vs is VioStatus.TRACKING and not held and dt <= self.conf.blind.max_frame_gap_s
         if vs in (VioStatus.RESET, VioStatus.INITIALISING):
@@ -311,6 +334,28 @@ class Fusion:
             self.ekf.inflate(inc)
             return FusedState(t_ns, self.ekf.x.copy(), self.ekf.P.copy(), self.status, None)
         return FusedState(t_ns, *self._dead_reckoning_guess(p), self.status, None)
+
+    def _on_jump(self, t_ns: int, jump: F64) -> None:
+        """The odometry jumped by ``jump`` (a discontinuity, not motion): what is held in odom coordinates
+        from before it moves with it, so that later motion continues from the new pose and older keyframes
+        still fit the same alignment (a jump to a placeholder and back cancels out)."""
+        J = np.asarray(jump, float)[:3].copy()
+        self._jumps.append((int(t_ns), J))
+        for k in self.window:
+            k.p_odom = k.p_odom + J
+        self.integrity.shift(J[:2])
+        if self.alignment is not None:
+            self.alignment = replace(self.alignment, t=self.alignment.t - self.alignment.rotate(J))
+        if self._guess is not None:
+            en, cov, p0, t0 = self._guess
+            self._guess = (en, cov, p0 + J, t0)
+        if self._last_fix is not None:
+            t1, p1, z1, c1 = self._last_fix
+            self._last_fix = (t1, p1 + J, z1, c1)
+
+    def _jump_since(self, t_ns: int) -> F64:
+        """The odometry jumps after ``t_ns``: added to an odom position captured then (a late query)."""
+        return sum((J for t, J in self._jumps if t > t_ns), np.zeros(3))
 
     # --- time without visual tracking ---------------------------------------------------------------------
     def _accrue_blind(self, t_ns: int, dt: float, visual: bool, step_m: float, cov_odom: F64 | None) -> float:
@@ -405,6 +450,16 @@ class Fusion:
         self.ekf = PositionEkf(np.asarray(en0, float)[:2], 1e-2 * np.eye(2), self.conf.ekf)
         self.status = FixStatus.ALIGNED
 
+    def restart_vio_ip(self, initial_pose: tuple[F64, float], p_odom: F64) -> None:
+        """VIO+IP after a VIO restart: re-anchored on the known pose at that time (map position of the body and
+        yaw of ``R_map_odom``), as the paper's baseline would be."""
+        if self.baseline is not Baseline.VIO_IP:
+            raise ValueError("restart_vio_ip is for the vio-ip baseline")
+        self._initial_pose = initial_pose
+        p = np.asarray(p_odom, float)[:3]
+        self._start_vio_ip(p)
+        self._p_last = p
+
     def _vpr_only_state(self, t_ns: int) -> FusedState:
         if self._vpr_hold is None:
             return FusedState(t_ns, self._centre.copy(), self._radius**2 * np.eye(2), FixStatus.DEAD_RECKONING, None)
@@ -442,7 +497,7 @@ class Fusion:
         if obs is None:
             self.counts.filtered_out += 1
             return None
-        pc = np.asarray(p_odom_capture, float)[:3]
+        pc = np.asarray(p_odom_capture, float)[:3] + self._jump_since(int(t_capture_ns))
         if self.baseline is Baseline.VPR_ONLY:
             self._vpr_hold = (obs.en_map, obs.cov)
             if self.first_fix_ns is None:
@@ -458,6 +513,9 @@ class Fusion:
             C = C + self.conf.registration_floor_m**2 * np.eye(2)
         self._guess = (q.copy(), C.copy(), pc.copy(), int(t_capture_ns))
         self.window.append(_Kf(t_capture_ns, pc, q.copy(), C.copy()))
+        if not self._blind_at(t_capture_ns):  # a frame the VIO could not track is no evidence for a hypothesis
+            self.integrity.drift_frac = self.drift_frac
+            self.integrity.on_keyframe(t_capture_ns, pc, q, C)
         self._realign(t_capture_ns)
         self._instant_update(pc, q, C, kind, t_capture_ns)
         return obs
@@ -483,9 +541,16 @@ class Fusion:
         if self.baseline in (Baseline.VPR_ONLY,):
             return
         self.alignment = None
+        self.integrity.on_odometry_reset()
         if self.status is FixStatus.ALIGNED:
             self.status = FixStatus.LOST
             self.counts.lost_events += 1
+            self.counts.lost_reasons[LostReason.ODOMETRY_RESET.value] += 1
+
+    def on_compass(self, yaw_map_odom: float) -> None:
+        """The map yaw of the odom frame a compass reading implies (compass map yaw of the body minus the
+        odometry's yaw of the body at the same time): checks the alignment hypotheses' yaw."""
+        self.integrity.on_compass(float(yaw_map_odom))
 
     def heading_yaw_map_body(self, yaw_odom_body: float) -> float | None:
         """Map yaw of the body from the alignment, for the query orthorectification (None before)."""
@@ -533,32 +598,78 @@ class Fusion:
         al = align_window(np.array([k.p_odom for k in kfs]), np.array([k.q_map for k in kfs]),
                           covs, self.stride, self.conf.align)
         self.counts.alignments += 1
+        if self.conf.integrity.enabled:
+            self.integrity.propose(al)
+        if al is not None and al.trusted:
+            self.counts.trusted_alignments += 1
+        p_now = self._now_odom(kfs[-1].p_odom)
+        if self.ekf is None or self.status is FixStatus.LOST:
+            self._earn_fix(al, kfs, p_now, t_ns)
+            return
+        if self.conf.integrity.enabled:
+            rival = self.integrity.challenger()
+            if rival is not None:  # a distinct hypothesis now explains the evidence far better: it takes over
+                self.counts.lost_events += 1
+                self.counts.lost_reasons[LostReason.TAKEOVER.value] += 1
+                self._anchor_hypothesis(rival.alignment, int(rival.support.sum()), p_now, t_ns)
+                return
         if al is None or not al.trusted:
             return
-        self.counts.trusted_alignments += 1
-        p_now = self._now_odom(kfs[-1].p_odom)
         z, R = al.apply(p_now), al.cov_at(p_now)
         if self.conf.anchored_decorrelate:
             R = R * len(kfs)
-        # The odometry since the newest keyframe the fit rests on (an inlier: an outlier, e.g. a black frame's
-        # junk retrieval, constrains nothing) maps the present; its drift is shared with the state.
-        inl = al.inliers if len(al.inliers) == len(kfs) else np.ones(len(kfs), bool)
-        common = self.blind_var_since(max((k.t_ns for k, m in zip(kfs, inl, strict=True) if m), default=newest))
-        if self.ekf is None or self.status is FixStatus.LOST:
-            self._anchor(al, z, R + common * np.eye(2), t_ns)
-            return
+        common = self._common_since_inliers(al, kfs)
         if self.ekf.nis(z, R, common) > self.ekf.gate:
             self._disagreements += 1
             if self._disagreements >= self.conf.realign_after_disagreements:
                 # The filter sits on a wrong alignment: trusted evidence has pointed elsewhere repeatedly.
-                self.counts.lost_events += 1
-                self._anchor(al, z, R, t_ns)
+                if self.conf.integrity.enabled:
+                    self._declare_lost(min(k.t_ns for k in kfs), LostReason.DISAGREEMENT)
+                else:
+                    self.counts.lost_events += 1
+                    self._anchor(al, z, R, t_ns)
             return
         self._disagreements = 0
         self.alignment = al
         if self.conf.anchored_updates:
             self._count(Corrector.ANCHORED, self.ekf.update(z, R, gated=True, common_var=common,
                                                             rebase=False).accepted)
+
+    def _common_since_inliers(self, al: Alignment, kfs: list[_Kf]) -> float:
+        """The odometry since the newest keyframe the fit rests on (an inlier: an outlier, e.g. a black frame's
+        junk retrieval, constrains nothing) maps the present; its drift is shared with the state."""
+        newest = max((k.t_ns for k in kfs), default=0)
+        inl = al.inliers if len(al.inliers) == len(kfs) else np.ones(len(kfs), bool)
+        return self.blind_var_since(max((k.t_ns for k, m in zip(kfs, inl, strict=True) if m), default=newest))
+
+    def _earn_fix(self, al: Alignment | None, kfs: list[_Kf], p_now: F64, t_ns: int) -> None:
+        """Not anchored (or lost): anchor on the hypothesis that has earned a fix (the window's trusted
+        alignment itself when the integrity test is off)."""
+        if not self.conf.integrity.enabled:
+            if al is not None and al.trusted:
+                R = al.cov_at(p_now) * (len(kfs) if self.conf.anchored_decorrelate else 1)
+                self._anchor(al, al.apply(p_now), R + self._common_since_inliers(al, kfs) * np.eye(2), t_ns)
+            return
+        h = self.integrity.confirmed()
+        if h is not None:
+            self._anchor_hypothesis(h.alignment, int(h.support.sum()), p_now, t_ns)
+
+    def _anchor_hypothesis(self, al: Alignment, n_support: int, p_now: F64, t_ns: int) -> None:
+        R = al.cov_at(p_now) * (max(n_support, 1) if self.conf.anchored_decorrelate else 1)
+        newest = self.integrity.evidence[-1].t_ns if self.integrity.evidence else t_ns
+        self._anchor(al, al.apply(p_now), R + self.blind_var_since(newest) * np.eye(2), t_ns)
+
+    def _declare_lost(self, since_ns: int, reason: LostReason) -> None:
+        """The fix is in doubt: ``lost`` until a hypothesis earns a fix on the evidence since ``since_ns``."""
+        self.status = FixStatus.LOST
+        self.counts.lost_events += 1
+        self.counts.lost_reasons[reason.value] += 1
+        self._rejections = 0
+        self._disagreements = 0
+        kept = [k for k in self.window if k.t_ns >= since_ns]
+        self.window.clear()
+        self.window.extend(kept)
+        self.integrity.keep_since(since_ns)
 
     def _anchor(self, al: Alignment, z: F64, R: F64, t_ns: int) -> None:
         if self.ekf is not None:
@@ -582,9 +693,13 @@ class Fusion:
         # along the same d since its last update, in the state too: that shared part tells the update nothing
         # (left out of the gain, kept in P, as the blind drift).
         shared = min((self.drift_frac * float(np.linalg.norm(d[:2]))) ** 2, self.ekf.drift_var())
-        res = self.ekf.update(z, R - shared * np.eye(2), gated=True,
-                              common_var=self.blind_var_since(t_capture_ns) + shared)
+        R_own, common = R - shared * np.eye(2), self.blind_var_since(t_capture_ns) + shared
+        innovation = self.ekf.innovation(z, R_own, common)
+        res = self.ekf.update(z, R_own, gated=True, common_var=common)
         self._count(kind, res.accepted)
+        if (self.conf.integrity.enabled and self.status is FixStatus.ALIGNED and kind is not Corrector.ANCHORED
+                and not self._blind_at(t_capture_ns) and self._monitor(*innovation, t_capture_ns)):
+            return res.accepted
         # A rejected observation of a frame the VIO could not track (black, blurred) is no evidence against
         # the alignment: it does not count towards ``lost``.
         if kind in (Corrector.INSTANT, Corrector.REGISTRATION) and (res.accepted or not self._blind_at(t_capture_ns)):
@@ -597,12 +712,25 @@ class Fusion:
                 if self._rejections >= self.conf.lost_after_rejections and self.status is FixStatus.ALIGNED:
                     self.status = FixStatus.LOST
                     self.counts.lost_events += 1
+                    self.counts.lost_reasons[LostReason.REJECTIONS.value] += 1
                     # The keyframes before the streak agreed with the alignment now in doubt: drop them so
                     # the next alignment rests on the evidence that contradicted it.
                     kept = [k for k in self.window if k.t_ns >= self._streak_t0]
                     self.window.clear()
                     self.window.extend(kept)
         return res.accepted
+
+    def _monitor(self, nu: F64, S: F64, t_capture_ns: int) -> bool:
+        """The integrity monitor's verdict on a keyframe's innovation; True when it put the fix in doubt
+        (``lost``, the evidence kept from the first inconsistent keyframe of the recent ones)."""
+        verdict = self.integrity.on_innovation(nu, S)
+        self._doubt.append((int(t_capture_ns), verdict is not Verdict.CONSISTENT))
+        if not verdict.in_doubt:
+            return False
+        since = min((t for t, bad in self._doubt if bad), default=int(t_capture_ns))
+        self._doubt.clear()
+        self._declare_lost(since, LostReason.GROSS if verdict is Verdict.GROSS else LostReason.SUSTAINED)
+        return True
 
     def _count(self, kind: Corrector, accepted: bool) -> None:
         (self.counts.updates if accepted else self.counts.rejections)[kind.value] += 1

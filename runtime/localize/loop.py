@@ -34,7 +34,14 @@ from runtime.localize.conf import PipelineConf
 from runtime.localize.fusion import Baseline, FusedState, Fusion, HeadingSource, camera_gap_variance
 from runtime.localize.keyframes import KeyframeSelector
 from runtime.localize.odometry import NO_IMAGE
-from runtime.localize.query import QueryJob, QueryResult, registration_yaw_map_odom, search_prior
+from runtime.localize.query import (
+    QueryJob,
+    QueryResult,
+    compass_yaw_map_odom,
+    pack_convergence,
+    registration_yaw_map_odom,
+    search_prior,
+)
 from runtime.localize.recorders import OdometryLog, RetrievalLog, Timer, TruthLog
 from runtime.localize.sensors import Nearest
 from runtime.localize.vio_ip import initial_pose_from_truth, ip_alignment
@@ -139,6 +146,7 @@ class FrameLoop:
         self.wall0 = time.perf_counter()
         self._pace = conf.realtime and not live  # a live source arrives at sensor rate by itself
         self._limit_ns = None if conf.max_duration_s is None else int(conf.max_duration_s * 1e9)
+        self._convergence = pack_convergence(pack)
 
     # --- the driver ---------------------------------------------------------------------------------
     def replay(self, samples: Iterable[Any], stop: threading.Event | None = None) -> None:
@@ -254,6 +262,8 @@ class FrameLoop:
             src = "none" if r.heading_source is None else r.heading_source.value
             st.heading_sources[src] = st.heading_sources.get(src, 0) + 1
             reg = r.registered
+            if d.item.compass_deg is not None:
+                fusion.on_compass(compass_yaw_map_odom(d.item.compass_deg, d.item.R_odom_body, self._convergence))
             fusion.on_retrieval(d.item.t_ns, d.item.p_odom, r.en_map, r.scores, reg)
             if reg is not None:
                 st.n_registered += 1
@@ -299,6 +309,17 @@ class FrameLoop:
         fusion = st.fusion if st.fusion is not None else self._start_fusion(f)
         # A VIO reset keeps the odometry frame continuous (runtime.vio.pipeline), so the alignment stays.
         st.n_resets += f.status is VioStatus.RESET
+        if conf.baseline is Baseline.VIO_IP:
+            # VIO+IP restarts with the VIO: re-anchored on the true pose of the first frame the restarted VIO
+            # tracks again, as at its start (the re-initialising VIO holds its position while the drone moves, and
+            # its new window's scale is not the old one's); without this the baseline never sees the truth again
+            if f.status is VioStatus.RESET:
+                self._vio_ip_restart = True
+            elif getattr(self, "_vio_ip_restart", False) and f.status in (VioStatus.TRACKING, VioStatus.DEGRADED):
+                self._vio_ip_restart = False
+                anchor = ip_alignment(initial_pose_from_truth(self._truth_flight, self._pack, f.t_ns), f.T_odom_body)
+                assert anchor is not None
+                fusion.restart_vio_ip(anchor, f.p_odom)
         self._remember(f.t_ns, f.p_odom)
         if self.worker is not None:
             if f.keyframe:
@@ -406,4 +427,5 @@ def trajectory_row(pack: Any, st: FusedState, T_odom_body: F64) -> TrajectoryRow
     w, x, y, z = R_to_quat_wxyz(R)
     sd = np.sqrt(np.clip(np.diag(st.cov), 0.0, None))
     return TrajectoryRow(st.t_ns, float(np.asarray(lat).reshape(-1)[0]), float(np.asarray(lon).reshape(-1)[0]), e, n,
-                         float(sd[0]), float(sd[1]), st.status, z=float(T_odom_body[2, 3]), q_xyzw=(x, y, z, w))
+                         float(sd[0]), float(sd[1]), st.status, z=float(T_odom_body[2, 3]), q_xyzw=(x, y, z, w),
+                         hpl_m=None if st.hpl_m is None else float(st.hpl_m))

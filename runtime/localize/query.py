@@ -124,6 +124,21 @@ def _scalar(x: Any) -> float:
     return float(np.asarray(x).reshape(-1)[0])
 
 
+def pack_convergence(pack: Any) -> float:
+    """:func:`grid_yaw_offset` at the pack's centre (0 for a pack without geodetic conversion)."""
+    if pack is None or not hasattr(pack, "bounds"):
+        return 0.0
+    e0, n0, e1, n1 = pack.bounds
+    lon_c, lat_c = pack.to_lonlat((e0 + e1) / 2, (n0 + n1) / 2)
+    return grid_yaw_offset(pack, _scalar(lat_c), _scalar(lon_c))
+
+
+def compass_yaw_map_odom(compass_deg: float, R_odom_body: F64, convergence: float) -> float:
+    """Map yaw of the odom frame a compass heading (degrees clockwise from north) implies at a keyframe."""
+    yaw_map_body = math.pi / 2 - math.radians(float(compass_deg)) + convergence
+    return yaw_map_body - math.atan2(R_odom_body[1, 0], R_odom_body[0, 0])
+
+
 def make_query(pack: Any, flight: Any, conf: PipelineConf | RunConf) -> Callable[[QueryJob], QueryResult]:
     """Keyframe -> top-K tiles with :class:`runtime.vpr.retrieval.Retriever`.
 
@@ -154,9 +169,7 @@ def make_query(pack: Any, flight: Any, conf: PipelineConf | RunConf) -> Callable
     region = RegionSearch(retriever.index, pack.grid, pack.tiles, conf.region)
     use_reg = conf.registration and conf.baseline is Baseline.FULL and can_register(pack)
     n_rot = max(1, int(retriever.conf.query.n_rotations))
-    e0, n0, e1, n1 = pack.bounds
-    lon_c, lat_c = pack.to_lonlat((e0 + e1) / 2, (n0 + n1) / 2)
-    convergence = grid_yaw_offset(pack, _scalar(lat_c), _scalar(lon_c))
+    convergence = pack_convergence(pack)
 
     def query(job: QueryJob) -> QueryResult:
         yaws, source = _headings(job, convergence, n_rot)

@@ -91,6 +91,12 @@ class ImuConf:
     acc_bias_sigma: float = 0.05  # m/s^2: spread of an uncalibrated bias about zero (MEMS turn-on bias)
     acc_bias_calib_sigma: float = 0.01  # m/s^2: residual uncertainty once calibrated (temperature, ageing)
     gyro_bias_sigma: float = 5e-3  # rad/s
+    # Full-scale range of the chip (the consumer class: MPU-6000 / ICM-20602 +-16 g, +-2000 deg/s; BMI088 +-24 g).
+    # A sample at or beyond 98 % of it is clipped (or, from a recorder that does not clip, outside what the chip
+    # measures): the increment over it is no measurement, and the estimator bridges it (pipeline, "IMU shock")
+    acc_range_mps2: float = 16.0 * 9.80665
+    gyro_range_rads: float = 2000.0 * 3.141592653589793 / 180.0
+    shock_window_s: float = 1.0  # a window failing this soon after clipped samples failed on them: no reset
     gap_s: float = 0.05  # a hole in the IMU stream longer than this degrades the estimate
     max_gap_s: float = 0.5  # beyond this the estimator resets
 
@@ -174,11 +180,40 @@ class InitConf:
 
 
 @dataclass(frozen=True)
+class GateConf:
+    """The metric check of the scale before ``tracking`` (:mod:`runtime.vio.flowcheck`): the VIO's displacement
+    against the flow's (ground-plane homography translation times the height) over ``baseline_s``, over the last
+    ``window_s``. Needs a height: the rangefinder, else the barometer over ground (``InitConf.baro_agl``)."""
+
+    enabled: bool = True
+    # 0.5 s: ten times a 20 Hz frame pair, so a per-frame attitude error of the de-rotation (measured +-0.4 px at
+    # hover on the independent flights, +-2 m/s per pair) weighs a tenth in velocity; short enough that the
+    # frontend keeps most tracks over it at 10 m/s and 70 m
+    baseline_s: float = 0.5
+    window_s: float = 2.0  # four independent baselines: the scatter (the measured noise) is from them
+    min_samples: int = 10
+    # the disagreement, in its measured sigmas, beyond which the scale is wrong: 3 (a 2-D normal exceeds it 1.1 % of
+    # the time; the sigma is measured on the flight, so a noisier sensor widens the gate with it)
+    max_z: float = 3.0
+    # the gate passes only once the window's motion resolves the scale this well: 1/3 of the smallest gross scale
+    # error seen at initialisation on the independent flights (1.3x), so that one is outside 3 sigmas; at rest the
+    # scale is not observed and the first start waits for motion
+    max_rel_sigma: float = 0.1
+    # floors of the sigma: the flat-ground flow metric's own accuracy in a tilted cruise (0.0 +- 0.3 %, measured for
+    # initialise.velocity_from_flow) with a 3x margin; and at rest a tenth of a pixel of de-rotation error over the
+    # baseline at 70 m (f 270 px): 0.1 * 70 / 270 / 0.5 = 0.05 m/s
+    min_rel_sigma: float = 0.01
+    min_sigma_mps: float = 0.05
+    reinit_keyframes: int = 2  # keyframes in a row outside the gate before the window starts again
+
+
+@dataclass(frozen=True)
 class VioConf:
     frontend: FrontendConf = field(default_factory=FrontendConf)
     imu: ImuConf = field(default_factory=ImuConf)
     backend: BackendConf = field(default_factory=BackendConf)
     init: InitConf = field(default_factory=InitConf)
+    gate: GateConf = field(default_factory=GateConf)
     use_range: bool = True
     use_baro: bool = True
     soft_reset_window_s: float = 5.0  # a second failure within this falls back to a full re-initialisation

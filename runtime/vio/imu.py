@@ -79,6 +79,34 @@ class ImuBuffer:
             pts = np.append(pts[:-1], [self.t[-1], t1_ns])
         return float(np.max(np.diff(pts)) * 1e-9) if len(pts) > 1 else 0.0
 
+    def saturated(self, t0_ns: int, t1_ns: int, acc_max: float, gyro_max: float) -> tuple[int, int] | None:
+        """The span of samples around a clip in ``(t0, t1]`` (a sample at or beyond 98 % of the full-scale range on
+        any axis: a chip clips there), or None.
+
+        The span reaches over the contiguous samples beyond a tenth of the gyro's range (200 deg/s for a 2000 deg/s
+        chip, more than a multirotor turns) or a quarter of the accelerometer's (4 g): the ringing around a clip
+        (the chip's anti-aliasing filter; measured on the independent flights' stop, 28-100 rad/s for 10-20 ms
+        either side of the clipped samples) is no measurement either."""
+        i0 = bisect.bisect_right(self.t, t0_ns)
+        i1 = bisect.bisect_right(self.t, t1_ns)
+        if i1 <= i0:
+            return None
+        g = np.abs(np.array(self.gyro[i0:i1])).max(axis=1)
+        a = np.abs(np.array(self.acc[i0:i1])).max(axis=1)
+        bad = np.flatnonzero((a >= 0.98 * acc_max) | (g >= 0.98 * gyro_max))
+        if len(bad) == 0:
+            return None
+        lo, hi = i0 + int(bad[0]), i0 + int(bad[-1])
+
+        def ringing(k: int) -> bool:
+            return bool(np.abs(self.gyro[k]).max() > 0.1 * gyro_max or np.abs(self.acc[k]).max() > 0.25 * acc_max)
+
+        while lo > 0 and ringing(lo - 1):
+            lo -= 1
+        while hi + 1 < len(self.t) and ringing(hi + 1):
+            hi += 1
+        return self.t[lo], self.t[hi]
+
     def integrate(self, pim: gtsam.PreintegratedCombinedMeasurements | gtsam.PreintegratedImuMeasurements,
                   t0_ns: int, t1_ns: int) -> int:
         """Integrate ``[t0, t1]`` into ``pim`` (sample-and-hold); returns the number of samples used."""

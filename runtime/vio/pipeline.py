@@ -2,12 +2,17 @@
 
 State machine (reported in :class:`runtime.types.VioStatus`):
 
-- ``INITIALISING`` until the IMU has covered the alignment window and the window holds a few
-  keyframes; the output pose is then the gravity-aligned attitude at the origin.
+- ``INITIALISING`` until the IMU has covered the alignment window, the window holds a few keyframes and,
+  with a height to measure it against (rangefinder, else barometer over ground), its scale agrees with the
+  flow's metric displacement (:mod:`runtime.vio.flowcheck`): a window whose scale disagrees beyond the measured
+  noise starts again from the measured velocity instead of passing; at rest the scale is not observed and the
+  first start waits for motion. The output pose is the gravity-aligned attitude at the origin until the start.
 - ``TRACKING`` while the frame is tracked and the last keyframe had visual factors.
 - ``DEGRADED`` when vision is missing (textureless, blurred, dropped frames: the window carries on with
   IMU factors and the altitude factor only, so the covariance grows), after an IMU gap, or for a
-  frame whose timestamp is a duplicate or out of order (it repeats the last estimate).
+  frame whose timestamp is a duplicate or out of order (it repeats the last estimate); and when a window failed
+  on an IMU shock (samples at the chip's full-scale range: a bump, a crash stop): a new window starts at the
+  last pose once the IMU is clear of it, without a reset, and reports tracking once the flow check agrees.
 - ``RESET`` on the frame where the estimator restarted: after an implausible state or a failed
   optimisation, a long IMU gap, or ``max_degraded_s`` of IMU-only propagation. The restart keeps
   the last good pose (the odometry frame stays continuous) with a broad velocity prior.
@@ -32,6 +37,7 @@ from runtime.frames import make_T
 from runtime.types import Keyframe, VioEstimate, VioStatus
 from runtime.vio.backend import Backend, BackendError, InconsistentStateError, KfState
 from runtime.vio.conf import VioConf
+from runtime.vio.flowcheck import FlowMetric, GateResult, ScaleGate
 from runtime.vio.frontend import FrameTracks, Frontend
 from runtime.vio.imu import ImuBuffer, preintegration_params
 from runtime.vio.initialise import FlowAlignment, R_from_gravity, initialise, velocity_from_flow
@@ -46,7 +52,12 @@ class VioStats:
     resets: int = 0
     degraded_frames: int = 0
     dropped_frames: int = 0
+    reinits: int = 0  # windows started again before tracking because the flow check refused their scale
+    shocks: int = 0  # windows that failed on IMU samples at the full-scale range and started again without a reset
     reasons: list[str] = field(default_factory=list)
+    # the flow check when the estimator first reported tracking (None: it never did, or had no height)
+    first_pass: GateResult | None = None
+    gate_log: list[tuple[int, GateResult]] = field(default_factory=list)
 
 
 class VioEstimator:
@@ -75,6 +86,12 @@ class VioEstimator:
         self._reset_times: list[int] = []
         self._align_pim: gtsam.PreintegratedImuMeasurements | None = None
         self._align_down: F64 | None = None
+        self._flow = FlowMetric(self.conf.gate, camera.K, self.R_body_cam)
+        self._gate = ScaleGate(self.conf.gate)
+        self._confirmed = False  # the flow check passed since the window started
+        self._after_shock = False  # re-armed by a shock: agreement at rest suffices, the status is DEGRADED
+        self._gate_fails = 0
+        self._shock_end: int | None = None  # the last clipped IMU sample (ImuBuffer.saturated)
 
     @property
     def keyframe_state(self) -> KfState | None:
@@ -150,6 +167,8 @@ class VioEstimator:
         try:
             return self._process(t_ns, image)
         except BackendError as exc:
+            if self._shock_end is not None and t_ns - self._shock_end < self.conf.imu.shock_window_s * 1e9:
+                return self._bridge_shock(t_ns, str(exc))
             return self._reset(t_ns, image, str(exc), trust_velocity=not isinstance(exc, InconsistentStateError))
 
     def _reset(self, t_ns: int, image: NDArray[np.uint8], why: str, trust_velocity: bool = True) -> VioEstimate:
@@ -160,6 +179,7 @@ class VioEstimator:
         measures the velocity again (from the flow and the range or barometer) instead of taking the wrong one."""
         self.stats.resets += 1
         self.stats.reasons.append(f"{t_ns}: reset: {why.strip().splitlines()[0]}")
+        self._after_shock = False
         last, kf = self._last, self._last_kf
         self._pim = None
         self._degraded_since = None
@@ -177,6 +197,7 @@ class VioEstimator:
                                             bias_acc=self._learned_acc_bias(kf))
                 self.backend.add_initial_tracks(self._prev_tracks)
                 self._last_kf = new_kf
+                self._arm_gate(after_shock=False)
                 self._pim = gtsam.PreintegratedCombinedMeasurements(
                     self.pim_params, gtsam.imuBias.ConstantBias(new_kf.bias_acc, new_kf.bias_gyro))
                 return VioEstimate(t_ns, T, v, np.diag([1e-2] * 3 + [1.0] * 3), VioStatus.RESET, False)
@@ -217,13 +238,17 @@ class VioEstimator:
         tracks = self.frontend.process(t_ns, image, R_cur_prev)
         self._last_frame_t = t_ns
         if not self.backend.started:
+            self._shock(t_prev, t_ns)
             est = self._try_start(t_ns, tracks, R_cur_prev, t_prev)
             self._prev_tracks = tracks
             if est is not None:
                 self._last_kf_image = image
                 return est
+            if self._after_shock:
+                return self._held_estimate(t_ns)
             return self._estimate(t_ns, np.eye(4), np.zeros(3), np.eye(6) * 1e6, VioStatus.INITIALISING, False)
         assert self._pim is not None and t_prev is not None and self._last_kf is not None
+        self._shock(t_prev, t_ns)
         self.imu.integrate(self._pim, t_prev, t_ns)
         vision_ok = not tracks.textureless
         dt_kf = (t_ns - self._last_kf.t_ns) * 1e-9
@@ -249,6 +274,9 @@ class VioEstimator:
             self.stats.keyframes += 1
             self._pim = gtsam.PreintegratedCombinedMeasurements(
                 self.pim_params, gtsam.imuBias.ConstantBias(kf.bias_acc, kf.bias_gyro))
+            if vision_ok:
+                self._observe(tracks, kf.T_odom_body, t_ns)
+            kf = self._gate_step(t_ns, kf, tracks)
             status = self._status(kf, degraded)
             return self._estimate(t_ns, kf.T_odom_body, kf.v_odom, kf.cov_pose, status, True)
         # between keyframes: IMU prediction from the last keyframe
@@ -261,19 +289,138 @@ class VioEstimator:
         J[3:, 3:] = R
         cov = kf.cov_pose + J @ np.asarray(self._pim.preintMeasCov())[:6, :6] @ J.T
         T = nav.pose().matrix()
+        if vision_ok:
+            self._observe(tracks, T, t_ns)
         status = self._status(kf, degraded)
         return self._estimate(t_ns, T, np.asarray(nav.velocity()), cov, status, False)
 
     def _status(self, kf: KfState, degraded: bool) -> VioStatus:
         if kf.index < 3:
-            return VioStatus.INITIALISING
+            return VioStatus.DEGRADED if self._after_shock else VioStatus.INITIALISING
+        if not self._confirmed:
+            return VioStatus.DEGRADED if self._after_shock else VioStatus.INITIALISING
         if degraded or kf.n_visual == 0:
             return VioStatus.DEGRADED
         return VioStatus.TRACKING
 
+    # --- the flow check of the scale (runtime.vio.flowcheck) and IMU shocks ----------------------------------
+    def _arm_gate(self, after_shock: bool) -> None:
+        """A new window (or one whose velocity a shock made unknown) must pass the flow check before tracking."""
+        self._flow.clear()
+        self._gate.clear()
+        self._gate_fails = 0
+        self._confirmed = not self.conf.gate.enabled
+        self._after_shock = after_shock
+
+    def _height(self, t_ns: int, T: F64) -> tuple[float, float] | None:
+        """Height over ground for the flow metric and its systematic relative sigma: the range along the vertical
+        (its spread is measured over the gate's window), else the barometer over ground (``InitConf``)."""
+        rng = self._recent(self._range, t_ns)
+        if rng is not None:
+            return rng * float(T[2, 2]), 0.0
+        baro = self._recent(self._baro, t_ns)
+        if baro is not None and self.conf.init.baro_agl and baro - self.conf.init.baro_ground_m > 2.0:
+            return baro - self.conf.init.baro_ground_m, self.conf.init.baro_agl_rel_sigma
+        return None
+
+    def _observe(self, tracks: FrameTracks, T: F64, t_ns: int) -> None:
+        if self._confirmed and not self._after_shock:
+            return
+        sample = self._flow.add(tracks, T, self._height(t_ns, T), self._cam_rotation)
+        if sample is not None:
+            self._gate.add(sample)
+
+    def _gate_step(self, t_ns: int, kf: KfState, tracks: FrameTracks) -> KfState:
+        """Pass, wait or start the window again at a keyframe that would report tracking (GateConf)."""
+        if self._confirmed or kf.index < 3:
+            return kf
+        if not self._gate.samples and self._height(t_ns, kf.T_odom_body) is None:
+            self._confirmed = True  # nothing metric to check the scale against (the IMU alone observes it)
+            return kf
+        r = self._gate.evaluate()
+        if r is None:
+            return kf
+        self.stats.gate_log.append((t_ns, r))
+        if r.consistent and (r.observable or self._after_shock):
+            if not self._after_shock and self.stats.first_pass is None:
+                self.stats.first_pass = r
+            self._confirmed, self._gate_fails, self._after_shock = True, 0, False
+            return kf
+        if r.consistent:
+            return kf  # at rest: the scale is not observed yet, wait for motion
+        self._gate_fails += 1
+        if self._gate_fails < self.conf.gate.reinit_keyframes:
+            return kf
+        return self._reinitialise(t_ns, kf, tracks, r)
+
+    def _reinitialise(self, t_ns: int, kf: KfState, tracks: FrameTracks, r: GateResult) -> KfState:
+        """A new window at the current pose with the velocity the flow measures now (its scale disagreed)."""
+        c = self.conf
+        v_xy, sigma = self._gate.velocity_now(t_ns)
+        v0 = np.array([v_xy[0], v_xy[1], 0.0])
+        T = kf.T_odom_body
+        z_ground, ground_sigma = self.backend.z_ground, None
+        rng = self._recent(self._range, t_ns)
+        if rng is not None:
+            z_ground, ground_sigma = float(T[2, 3] - rng * T[2, 2]), c.backend.range_sigma_m
+        self.stats.reinits += 1
+        self.stats.reasons.append(f"{t_ns}: re-initialise: the window's velocity is {r.err_mps:.2f} m/s off the flow's "
+                                  f"({r.z:.1f} sigma; scale {r.scale:.3f} at {r.speed_mps:.1f} m/s)")
+        new_kf = self.backend.start(t_ns, T, v0, max(sigma, c.gate.min_sigma_mps), c.init.moving_tilt_sigma_rad,
+                                    kf.bias_gyro, z_ground, 1e-3, 1e-3, ground_sigma)
+        self.backend.add_initial_tracks(tracks)
+        self._pim = gtsam.PreintegratedCombinedMeasurements(
+            self.pim_params, gtsam.imuBias.ConstantBias(new_kf.bias_acc, new_kf.bias_gyro))
+        self._arm_gate(after_shock=self._after_shock)
+        return new_kf
+
+    def _shock(self, t_prev: int | None, t_ns: int) -> bool:
+        """Whether the frame interval holds IMU samples at the chip's full-scale range (``ImuBuffer.saturated``): a
+        window that fails within ``ImuConf.shock_window_s`` of them starts again without a reset
+        (:meth:`_bridge_shock`)."""
+        if t_prev is None:
+            return False
+        c = self.conf.imu
+        span = self.imu.saturated(t_prev, t_ns, c.acc_range_mps2, c.gyro_range_rads)
+        if span is None:
+            return False
+        self._shock_end = max(span[1], self._shock_end or span[1])
+        return True
+
+    def _bridge_shock(self, t_ns: int, why: str) -> VioEstimate:
+        """A new window after a window failed on an IMU shock, continuous in the odometry frame, without a reset.
+
+        Why: the failure is the clipped samples' (their increment is no measurement), not the window's, whose pose,
+        yaw and biases carry over, while the tilt (from gravity) and the velocity (from the flow and the height)
+        are measured again once the alignment's IMU window is clear of the shock. Only on failure, because a window
+        often digests a clip: on the independent flights a 90 deg corner taken within 0.1 s (36 g, 39 rad/s) passed
+        with one degraded keyframe, while their end (10 -> 0 m/s within 0.1 s with the body flipping: 130 g and
+        620 rad/s) put 20 m/s of climb into the window, which failed (indeterminate system) and reset. Bridging
+        that interval inside the window instead (held samples, a broad IMU factor) left the tilt the stop removed in
+        the window, unobserved at rest, and it leaked into a 1.7 m/s^2 drift. Until the new window passes the flow
+        check the status is DEGRADED at the last pose."""
+        kf = self._last_kf
+        self.stats.shocks += 1
+        self.stats.reasons.append(f"{t_ns}: IMU shock (samples at the full-scale range): the window starts again "
+                                  f"after {why.strip().splitlines()[0][:80]}")
+        if kf is not None and self._last is not None:
+            self._resume = (self._last.T_odom_body, None, kf.bias_gyro, self._learned_acc_bias(kf))
+        self.backend.started = False
+        self._pim = None
+        self._after_shock = True
+        return self._held_estimate(t_ns)
+
+    def _held_estimate(self, t_ns: int) -> VioEstimate:
+        """While the window starts again after a shock: the last pose, DEGRADED, with a broad covariance."""
+        last = self._last
+        T = last.T_odom_body if last is not None else np.eye(4)
+        return self._estimate(t_ns, T, np.zeros(3), np.eye(6) * 1e2, VioStatus.DEGRADED, False)
+
     def _try_start(self, t_ns: int, tracks: FrameTracks, R_cur_prev: F64 | None, t_prev: int | None
                    ) -> VioEstimate | None:
         c = self.conf
+        if self._shock_end is not None and t_ns - int(c.init.window_s * 1e9) <= self._shock_end:
+            return None  # the alignment's IMU window must be clear of the clipped samples
         motion = None
         if self._prev_tracks is not None and R_cur_prev is not None:
             prev = self._prev_tracks
@@ -343,6 +490,7 @@ class VioEstimator:
                                 bias_acc=ba_resume)
         self.backend.add_initial_tracks(tracks)
         self._last_kf = kf
+        self._arm_gate(after_shock=self._after_shock)
         self._resume = None
         self._align = None
         self._pim = gtsam.PreintegratedCombinedMeasurements(

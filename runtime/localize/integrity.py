@@ -1,0 +1,463 @@
+"""Integrity of the fix: which alignment of the odometry to the map the evidence supports, when a fix is
+earned, when an earned fix is in doubt, and how far the position may be off (pure math, no I/O).
+
+FoundLoc (He et al. 2023, Sec. III-C) anchors the EKF on the first trusted sliding-window alignment. A
+false-positive cluster that the window happens to fit (a street of look-alike parking lots, a field edge
+repeated along a road) then becomes a confident wrong fix. Here the window's alignments are only
+*hypotheses* (:class:`Hypothesis`), kept several at a time, and each keyframe's VPR observation
+``(q, C)`` (the map position of the keyframe, a registration fix or a filtered tile) is evidence scored
+against every one of them.
+
+Evidence and likelihood. Under hypothesis ``h = (psi, t)`` keyframe ``i`` at odom position ``p_i`` is
+expected at ``h(p_i) = R(psi) p_i + t`` with covariance ``S_i = C_i + J_i Sigma_h J_i^T + (f d_i)^2 I``
+(``Sigma_h`` the hypothesis' own covariance, ``f`` the odometry drift fraction, ``d_i`` the odometry
+distance to the hypothesis' centre of support). A keyframe is either a true observation or a false
+positive anywhere on the map (area ``A``), so its likelihood ratio against "a false positive" is
+
+    lambda_i(h) = (1 - eps) N(q_i; h(p_i), S_i) A + eps,        clipped to [eps, lambda_max]
+
+and ``log L(h) = sum_i log lambda_i(h)``. The clip matters: a false registration is as precise as a true
+one, so no single keyframe may count for more than ``lambda_max``; agreement has to come from many.
+
+A fix is earned (:meth:`IntegrityMonitor.confirmed`) by the best hypothesis when
+
+- at least ``min_support`` keyframes agree with it within the ``gate_prob`` Mahalanobis gate,
+- they span ``min_extent_strides`` tile strides of track, or half of that with a heading change of
+  ``min_turn_deg`` (a yaw is only seen over distance, a wrong one is exposed by a turn),
+- at least ``min_recent_ratio`` of the keyframes since its first supporter agree, and the newest
+  ``recent_agree`` all do (a false cluster is local in time: a hypothesis that stopped collecting support
+  is not one to fly on),
+- ``log L(best) - log L(runner-up) >= log(min_lr)``, the runner-up being the best *distinct* hypothesis
+  (another place or a yaw ``distinct_yaw_deg`` apart) or, when there is none, a hypothesis with no support;
+- and, where a compass exists, the hypothesis' yaw agrees with the compass within ``compass_sigmas`` times
+  the compass noise measured in flight (:class:`CompassTrack`). A disagreeing yaw is *suspect*: the fix then
+  needs ``suspect_factor`` times the support, extent and margin (a biased compass must not stop a fix, and a
+  wrong yaw must not pass quietly); it is counted.
+
+After the fix (:meth:`IntegrityMonitor.on_innovation`) every keyframe's normalised innovation squared against
+the EKF is tested: a gross one (beyond the ``gross_prob`` chi-square(2) quantile) confirmed by a second within
+``gross_confirm`` keyframes, or a sustained one (the sum over the last ``monitor_window`` keyframes beyond the
+``monitor_prob`` chi-square(2 W) quantile) says the fix is in doubt: the fusion declares ``lost``, keeps only
+the evidence since the inconsistency began and earns a fix again. A distinct hypothesis whose margin over the
+anchored one reaches ``min_lr`` takes over (:meth:`IntegrityMonitor.challenger`).
+
+Protection level (:func:`protection_level`): the radius the horizontal error exceeds with probability at most
+``integrity_risk`` under the fused covariance: for a 2-D Gaussian, ``P(|e| > k sqrt(lambda_max)) <= exp(-k^2/2)``,
+so ``HPL = sqrt(-2 ln risk) sqrt(lambda_max(P))``.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections import deque
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.stats import chi2
+
+from runtime.localize.alignment import AlignConf, Alignment, align_window, fit_covariance, procrustes_yaw
+
+F64 = NDArray[np.float64]
+RIVAL_MIN = 3  # keyframes a rival hypothesis is fitted from
+
+
+@dataclass(frozen=True)
+class IntegrityConf:
+    """Settings of the hypothesis test and the monitor (module docstring)."""
+
+    enabled: bool = True  # False: the window's first trusted alignment anchors (the paper's behaviour)
+    max_hypotheses: int = 4
+    evidence: int = 24  # keyframes kept as evidence (a rigid fit holds over a few hundred metres of VIO)
+    outlier_prob: float = 0.3  # prior share of keyframes whose VPR observation is a false positive
+    lambda_max: float = 20.0  # the most one keyframe can count for (likelihood ratio)
+    gate_prob: float = 0.997  # a keyframe agrees with a hypothesis inside this Mahalanobis gate
+    min_support: int = 6
+    min_extent_strides: float = 3.0
+    min_turn_deg: float = 30.0
+    min_recent_ratio: float = 0.5
+    recent_agree: int = 2  # the newest keyframes must all agree: a false cluster is local in time
+    min_lr: float = 1000.0
+    distinct_yaw_deg: float = 10.0
+    distinct_strides: float = 0.5
+    compass_sigmas: float = 3.0
+    compass_floor_deg: float = 3.0  # a magnetometer's error beyond its scatter (soft iron, local field)
+    suspect_factor: float = 2.0
+    gross_prob: float = 1.0 - 1e-6
+    gross_confirm: int = 3
+    monitor_window: int = 5
+    monitor_prob: float = 0.999
+    integrity_risk: float = 1e-7  # per row, for the protection level
+
+
+class Verdict(enum.Enum):
+    """What one keyframe's innovation says about the fix."""
+
+    CONSISTENT = "consistent"
+    SUSPECT = "suspect"  # inconsistent, not (yet) confirmed
+    GROSS = "gross"  # a gross inconsistency confirmed: the fix is in doubt
+    SUSTAINED = "sustained"  # the recent innovations together are inconsistent: the fix is in doubt
+
+    @property
+    def in_doubt(self) -> bool:
+        return self in (Verdict.GROSS, Verdict.SUSTAINED)
+
+
+@dataclass(frozen=True)
+class Evidence:
+    """One keyframe's VPR observation: odom position, map position and its covariance."""
+
+    t_ns: int
+    p_odom: F64  # (2,)
+    q_map: F64  # (2,)
+    cov: F64  # (2, 2)
+
+
+@dataclass
+class Hypothesis:
+    """An alignment of the odometry to the map under test."""
+
+    ident: int
+    alignment: Alignment
+    log_l: float = 0.0
+    support: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, bool))
+    extent_m: float = 0.0
+    turn_deg: float = 0.0
+    recent_ratio: float = 0.0
+    compass_suspect: bool = False
+
+
+@dataclass
+class IntegrityCounts:
+    hypotheses: int = 0  # distinct hypotheses opened
+    confirmations: int = 0
+    suspect_confirmations: int = 0  # fixes earned against the compass (with the stricter evidence)
+    compass_rejections: int = 0  # confirmations held back because the yaw disagreed with the compass
+    gross: int = 0
+    sustained: int = 0
+    takeovers: int = 0
+
+
+class CompassTrack:
+    """The compass' view of the odom frame's map yaw, ``yaw_map_odom = yaw_map_body(compass) - yaw_odom_body``,
+    and its noise measured in flight (robust scatter of the recent samples)."""
+
+    def __init__(self, maxlen: int = 64) -> None:
+        self._s: deque[float] = deque(maxlen=maxlen)
+
+    def add(self, yaw_map_odom: float) -> None:
+        if math.isfinite(yaw_map_odom):
+            self._s.append(float(yaw_map_odom))
+
+    def clear(self) -> None:
+        self._s.clear()
+
+    @property
+    def n(self) -> int:
+        return len(self._s)
+
+    def estimate(self) -> tuple[float, float] | None:
+        """Circular mean and standard deviation (rad; 1.4826 MAD) of the samples; None with fewer than 3."""
+        if len(self._s) < 3:
+            return None
+        a = np.asarray(self._s)
+        mean = math.atan2(float(np.mean(np.sin(a))), float(np.mean(np.cos(a))))
+        dev = np.abs(np.angle(np.exp(1j * (a - mean))))
+        return mean, 1.4826 * float(np.median(dev))
+
+
+def _rot(yaw: float) -> F64:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s], [s, c]])
+
+
+def wrap(a: float) -> float:
+    return math.remainder(a, 2 * math.pi)
+
+
+def protection_level(cov: F64, integrity_risk: float) -> float:
+    """Horizontal protection level (m) of a 2x2 position covariance (module docstring)."""
+    c = np.asarray(cov, float)[:2, :2]
+    if not np.isfinite(c).all():
+        return math.inf
+    lam = float(np.max(np.linalg.eigvalsh(0.5 * (c + c.T))))
+    return math.sqrt(-2.0 * math.log(integrity_risk)) * math.sqrt(max(lam, 0.0))
+
+
+class IntegrityMonitor:
+    """Hypotheses, their evidence, the fix's confirmation and the innovation monitor (module docstring).
+
+    ``stride_m``: the pack's tile stride (distances scale with it); ``area_m2``: the map's area (where a false
+    positive may land)."""
+
+    def __init__(self, conf: IntegrityConf, stride_m: float, area_m2: float, align: AlignConf) -> None:
+        self.conf = conf
+        self.stride = float(stride_m)
+        self.area = max(float(area_m2), self.stride**2)
+        self.align = align
+        self.evidence: deque[Evidence] = deque(maxlen=max(int(conf.evidence), 2))
+        self.hypotheses: list[Hypothesis] = []
+        self.anchored: int | None = None  # ident of the hypothesis the fix rests on
+        self.compass = CompassTrack()
+        self.counts = IntegrityCounts()
+        self.drift_frac = 0.02
+        self._next_id = 0
+        self._nis: deque[float] = deque(maxlen=max(int(conf.monitor_window), 1))
+        self._gross_age: int | None = None  # keyframes since the last gross innovation
+        self._gross_nu: tuple[F64, F64] | None = None  # that innovation and its covariance
+        self._gate = float(chi2.ppf(conf.gate_prob, df=2))
+        self._gross = float(chi2.ppf(conf.gross_prob, df=2))
+        w = max(int(conf.monitor_window), 1)
+        self._sustained = float(chi2.ppf(conf.monitor_prob, df=2 * w))
+
+    # --- evidence -----------------------------------------------------------------------------------
+    def on_keyframe(self, t_ns: int, p_odom: F64, q_map: F64, cov: F64) -> None:
+        """A keyframe's VPR observation: new evidence for and against every hypothesis."""
+        self.evidence.append(Evidence(int(t_ns), np.asarray(p_odom, float)[:2].copy(),
+                                      np.asarray(q_map, float)[:2].copy(), np.asarray(cov, float)[:2, :2].copy()))
+        self._seed_rival()
+        self._score_all()
+
+    def propose(self, al: Alignment | None) -> None:
+        """A window alignment (any, trusted or not) as a hypothesis; merged into an equal one if there is."""
+        if al is None or int(np.sum(al.inliers)) < 2:
+            return
+        for h in self.hypotheses:
+            if self._same(h.alignment, al):
+                return
+        self.counts.hypotheses += 1
+        self.hypotheses.append(Hypothesis(self._next_id, al))
+        self._next_id += 1
+        self._score_all()
+
+    def shift(self, jump: F64) -> None:
+        """The odometry jumped by ``jump`` (odom frame): the evidence and hypotheses move with it."""
+        J = np.asarray(jump, float)[:2]
+        self.evidence = deque((Evidence(e.t_ns, e.p_odom + J, e.q_map, e.cov) for e in self.evidence),
+                              maxlen=self.evidence.maxlen)
+        for h in self.hypotheses:
+            h.alignment = replace(h.alignment, t=h.alignment.t - h.alignment.rotate(J))
+
+    def keep_since(self, t_ns: int) -> None:
+        """Drop the evidence before ``t_ns`` (it agreed with a fix now in doubt)."""
+        kept = [e for e in self.evidence if e.t_ns >= t_ns]
+        self.evidence.clear()
+        self.evidence.extend(kept)
+        self._score_all()
+
+    def on_odometry_reset(self) -> None:
+        """A new odom frame: the evidence and hypotheses no longer apply."""
+        self.evidence.clear()
+        self.hypotheses.clear()
+        self.compass.clear()
+        self._reset_monitor()
+
+    def on_compass(self, yaw_map_odom: float) -> None:
+        self.compass.add(yaw_map_odom)
+
+    # --- the fix ------------------------------------------------------------------------------------
+    def ranked(self) -> list[Hypothesis]:
+        return sorted(self.hypotheses, key=lambda h: -h.log_l)
+
+    def margin(self, h: Hypothesis) -> float:
+        """``log L(h)`` minus that of the best hypothesis distinct from it (0 when there is none)."""
+        rivals = [o.log_l for o in self.hypotheses if o is not h and not self._same(o.alignment, h.alignment)]
+        return h.log_l - max(rivals + [0.0])
+
+    def confirmed(self) -> Hypothesis | None:
+        """The hypothesis that has earned a fix, or None (module docstring)."""
+        ranked = self.ranked()
+        if not ranked:
+            return None
+        h = ranked[0]
+        suspect = self._compass_suspect(h)
+        if h.compass_suspect != suspect:
+            h.compass_suspect = suspect
+        factor = self.conf.suspect_factor if suspect else 1.0
+        if not self._earned(h, factor):
+            if suspect and self._earned(h, 1.0):
+                self.counts.compass_rejections += 1
+            return None
+        self.counts.confirmations += 1
+        self.counts.suspect_confirmations += int(suspect)
+        self.anchored = h.ident
+        self._reset_monitor()
+        self.anchored = h.ident
+        return h
+
+    def challenger(self) -> Hypothesis | None:
+        """A distinct hypothesis that now beats the anchored one by the confirmation margin and has earned a
+        fix by itself: it should take over."""
+        cur = self._by_id(self.anchored)
+        best = self.ranked()[0] if self.hypotheses else None
+        if cur is None or best is None or best is cur or self._same(best.alignment, cur.alignment):
+            return None
+        if best.log_l - cur.log_l < math.log(self.conf.min_lr) or not self._earned(best, 1.0):
+            return None
+        self.counts.takeovers += 1
+        return best
+
+    def _earned(self, h: Hypothesis, factor: float) -> bool:
+        c = self.conf
+        n = int(h.support.sum())
+        spread = h.extent_m >= c.min_extent_strides * self.stride * factor or (
+            h.extent_m >= 0.5 * c.min_extent_strides * self.stride * factor and h.turn_deg >= c.min_turn_deg)
+        recent = h.support[-c.recent_agree:] if c.recent_agree > 0 else h.support[:0]
+        return bool(n >= math.ceil(c.min_support * factor) and spread and h.recent_ratio >= c.min_recent_ratio
+                    and len(recent) == c.recent_agree and recent.all()
+                    and self.margin(h) >= factor * math.log(c.min_lr))
+
+    def _compass_suspect(self, h: Hypothesis) -> bool:
+        est = self.compass.estimate()
+        if est is None:
+            return False
+        mean, sd = est
+        sig = math.sqrt(sd**2 / max(self.compass.n, 1) + math.radians(self.conf.compass_floor_deg) ** 2
+                        + h.alignment.yaw_std_rad**2 + sd**2)
+        return abs(wrap(h.alignment.yaw - mean)) > self.conf.compass_sigmas * sig
+
+    # --- after the fix ------------------------------------------------------------------------------
+    def on_innovation(self, nu: F64, S: F64) -> Verdict:
+        """One keyframe's innovation ``nu`` (observation minus fused state) with its covariance ``S``.
+
+        A gross innovation is confirmed only by a second one that agrees with it (their difference inside the
+        gate of their summed covariances): a wrong fix displaces every later observation the same way, while
+        two false positives land in unrelated places. Gross ones stay out of the sustained sum, which looks for
+        a moderate inconsistency that persists."""
+        nu = np.asarray(nu, float)[:2]
+        S = np.asarray(S, float)[:2, :2]
+        nis = float(nu @ np.linalg.solve(S, nu))
+        if not math.isfinite(nis):
+            return Verdict.CONSISTENT
+        if self._gross_age is not None:
+            self._gross_age += 1
+            if self._gross_age > self.conf.gross_confirm:
+                self._gross_age, self._gross_nu = None, None
+        if nis > self._gross:
+            first = self._gross_nu
+            if first is not None:
+                d = nu - first[0]
+                if float(d @ np.linalg.solve(S + first[1], d)) <= self._gate:
+                    self.counts.gross += 1
+                    self._reset_monitor()
+                    return Verdict.GROSS
+            self._gross_age, self._gross_nu = 0, (nu.copy(), S.copy())
+            return Verdict.SUSPECT
+        self._nis.append(nis)
+        if len(self._nis) == self._nis.maxlen and sum(self._nis) > self._sustained:
+            self.counts.sustained += 1
+            self._reset_monitor()
+            return Verdict.SUSTAINED
+        return Verdict.SUSPECT if nis > self._gate else Verdict.CONSISTENT
+
+    def _reset_monitor(self) -> None:
+        self._nis.clear()
+        self._gross_age, self._gross_nu = None, None
+        self.anchored = None
+
+    # --- internals ----------------------------------------------------------------------------------
+    def _by_id(self, ident: int | None) -> Hypothesis | None:
+        return next((h for h in self.hypotheses if h.ident == ident), None)
+
+    def _same(self, a: Alignment, b: Alignment) -> bool:
+        if abs(wrap(a.yaw - b.yaw)) > math.radians(self.conf.distinct_yaw_deg):
+            return False
+        ps = np.array([e.p_odom for e in self.evidence]) if self.evidence else np.zeros((1, 2))
+        return bool(np.max(np.linalg.norm(a.apply(ps) - b.apply(ps), axis=1))
+                    <= self.conf.distinct_strides * self.stride)
+
+    def _seed_rival(self) -> None:
+        """A fit of the evidence the best hypothesis does not explain (sequential RANSAC), from as few as
+        ``RIVAL_MIN`` keyframes: a rival must exist before the best one's margin over it means anything."""
+        if not self.hypotheses:
+            return
+        best = self.ranked()[0]
+        rest = [e for e, s in zip(self.evidence, best.support, strict=False) if not s]
+        if len(rest) >= RIVAL_MIN:
+            self.propose(self._fit(rest, replace(self.align, min_keyframes=RIVAL_MIN, min_inliers=RIVAL_MIN)))
+
+    def _fit(self, ev: list[Evidence], conf: AlignConf) -> Alignment | None:
+        return align_window(np.array([e.p_odom for e in ev]), np.array([e.q_map for e in ev]),
+                            np.array([e.cov for e in ev]), self.stride, conf)
+
+    def _score_all(self) -> None:
+        for h in self.hypotheses:
+            self._refine(h)
+            self._score(h)
+        # merge hypotheses that refined onto each other; keep the strongest few
+        kept: list[Hypothesis] = []
+        for h in self.ranked():
+            if h.ident == self.anchored or not any(self._same(h.alignment, k.alignment) for k in kept):
+                kept.append(h)
+        keep_ids = {h.ident for h in kept[: self.conf.max_hypotheses]} | {self.anchored}
+        self.hypotheses = [h for h in kept if h.ident in keep_ids]
+
+    def _residuals(self, al: Alignment) -> tuple[F64, F64]:
+        """Mahalanobis distances squared and the Gaussian densities of the evidence under ``al``."""
+        ev = list(self.evidence)
+        p = np.array([e.p_odom for e in ev])
+        q = np.array([e.q_map for e in ev])
+        centre = p.mean(0)
+        r = q - al.apply(p)
+        d2 = np.empty(len(ev))
+        dens = np.empty(len(ev))
+        for i, e in enumerate(ev):
+            drift = (self.drift_frac * float(np.linalg.norm(e.p_odom - centre))) ** 2
+            S = e.cov + al.cov_at(e.p_odom) + drift * np.eye(2)
+            S = 0.5 * (S + S.T) + 1e-6 * np.eye(2)
+            d2[i] = float(r[i] @ np.linalg.solve(S, r[i]))
+            dens[i] = math.exp(-0.5 * d2[i]) / (2 * math.pi * math.sqrt(max(float(np.linalg.det(S)), 1e-12)))
+        return d2, dens
+
+    def _refine(self, h: Hypothesis) -> None:
+        """Refit the hypothesis on the evidence inside its gate (weighted Procrustes) with the covariance of
+        that fit (it shrinks as support grows; the window fit's would keep a wide gate far from the origin)."""
+        if len(self.evidence) < 3:
+            return
+        d2, _ = self._residuals(h.alignment)
+        m = d2 <= self._gate
+        if m.sum() < 3:
+            return
+        ev = [e for e, k in zip(self.evidence, m, strict=True) if k]
+        p, q, C = (np.array([getattr(e, a) for e in ev]) for a in ("p_odom", "q_map", "cov"))
+        w = np.array([1.0 / max(float(np.trace(c)), 1e-6) for c in C])
+        yaw, t = procrustes_yaw(p, q, w)
+        res = q - (p @ _rot(yaw).T + t)
+        h.alignment = replace(h.alignment, yaw=float(yaw), t=t, cov=fit_covariance(p, C, yaw, res, np.ones(len(p))))
+
+    def _score(self, h: Hypothesis) -> None:
+        c = self.conf
+        if not self.evidence:
+            h.log_l, h.support = 0.0, np.zeros(0, bool)
+            return
+        d2, dens = self._residuals(h.alignment)
+        lam = np.clip((1.0 - c.outlier_prob) * dens * self.area + c.outlier_prob, c.outlier_prob, c.lambda_max)
+        h.log_l = float(np.sum(np.log(lam)))
+        h.support = d2 <= self._gate
+        p = np.array([e.p_odom for e in self.evidence])
+        sp = p[h.support]
+        h.extent_m = _extent(sp)
+        h.turn_deg = _turn_deg(sp)
+        first = int(np.argmax(h.support)) if h.support.any() else len(h.support)
+        h.recent_ratio = float(h.support[first:].mean()) if first < len(h.support) else 0.0
+
+
+def _extent(p: F64) -> float:
+    if len(p) < 2:
+        return 0.0
+    d = p[:, None, :] - p[None, :, :]
+    return float(np.sqrt(np.max(np.sum(d * d, axis=-1))))
+
+
+def _turn_deg(p: F64, min_step_m: float = 10.0) -> float:
+    """Spread of the track's direction between successive supporting keyframes (deg): 0 on a straight line."""
+    if len(p) < 3:
+        return 0.0
+    d = np.diff(p, axis=0)
+    d = d[np.linalg.norm(d, axis=1) >= min_step_m]
+    if len(d) < 2:
+        return 0.0
+    a = np.arctan2(d[:, 1], d[:, 0])
+    rel = np.angle(np.exp(1j * (a - a[0])))
+    return float(np.degrees(np.max(rel) - np.min(rel)))
