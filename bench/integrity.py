@@ -9,7 +9,8 @@ error while aligned, σ-consistency (share of aligned rows within 3σ) and, when
 its compass and with the compass 30° off), generated (``mapbuild simulate``: cross-year look-alike fields,
 forest canopy, a map with holes, a town, dusk, a biased and a missing compass) and injected false-positive
 retrievals (a real run's ``retrievals.csv`` with consistent wrong clusters or a displaced copy of the true
-track mixed in, replayed with ``--retrievals`` on the run's own VIO poses).
+track mixed in, replayed with ``--retrievals`` on the run's own VIO poses; such a replay runs no sub-tile
+registration, so these rows score the tile-level filter, alignment and EKF against the unchanged replay).
 
     python bench/integrity.py [--quick] [--flights NAME,...] [--work DIR] [--shared DIR] [--pack KEY=PACK]
     python bench/integrity.py --list
@@ -445,7 +446,9 @@ def title(quick: bool) -> str:
             "independent flights were never tuned on. Independent: rendered by another program "
             "(../shared/data/independent_flights); generated: `mapbuild simulate` (bench/table2.py's hard-set "
             "sensors); injected: a real run's retrievals with wrong candidates put first on blocks of "
-            f"{INJECT_BLOCK} consecutive keyframes, replayed on that run's VIO poses. Confidently wrong: "
+            f"{INJECT_BLOCK} consecutive keyframes, replayed on that run's VIO poses (a `--retrievals` replay has no "
+            "sub-tile registration: it scores the tile-level filter, alignment and EKF, and its `-replay` row, "
+            "the unchanged retrievals, is the control). Confidently wrong: "
             f"aligned with error > max({SIGMA_K:g}σ, {WRONG_FLOOR_M:g} m), σ = sqrt(std_e² + std_n²), in seconds of "
             f"flight. Targets: 0 s confidently wrong on every flight, σ-consistency >= {100 * TARGET_CONSISTENCY:g} "
             f"%, first fix < {TARGET_FIX_S:g} s where the map allows (misses: wrong / σ / fix).")

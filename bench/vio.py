@@ -456,7 +456,11 @@ def takeoff_row(fl: Any, conf: Any) -> dict[str, Any]:
         row["gate_scale_err_pct"] = 100.0 * (vio.stats.first_pass.scale - 1.0)
     if len(est) > 10 and t_track is not None:
         E, G, T = np.array(est), np.array(gt), np.array(t_est)
-        m = (T - t_track) * 1e-9 <= _INIT_SPAN_S
+        # from the first tracked frame that moves (a start reported at hover is scored on its first motion)
+        speed = np.linalg.norm(np.diff(G[:, :2], axis=0), axis=1) / np.maximum(np.diff(T) * 1e-9, 1e-9)
+        moving = np.flatnonzero(speed > _INIT_MIN_SPEED)
+        t0 = T[moving[0]] if len(moving) else T[0]
+        m = ((T - t0) * 1e-9 >= 0.0) & ((T - t0) * 1e-9 <= _INIT_SPAN_S)
         d_gt = float(np.sum(np.linalg.norm(np.diff(G[m], axis=0), axis=1)))
         if d_gt > 1.0:
             row["init_scale_err_pct"] = 100.0 * (float(np.sum(np.linalg.norm(np.diff(E[m], axis=0), axis=1))) / d_gt
@@ -466,6 +470,7 @@ def takeoff_row(fl: Any, conf: Any) -> dict[str, Any]:
 
 
 _INIT_SPAN_S = 2.0  # the span after the first TRACKING over which the initial scale is measured against the truth
+_INIT_MIN_SPEED = 1.0  # m/s: that span starts at the first tracked frame moving this fast (truth)
 
 
 def _takeoff_flights(root: Path, accels: list[float], seeds: int, duration: float) -> list[Path]:
@@ -503,10 +508,11 @@ def _print_takeoff(rows: list[dict[str, Any]]) -> None:
         cells = [f"{r.get(c, ''):>20}" if c == "flight" else
                  (f"{r.get(c):>10.2f}" if isinstance(r.get(c), float) else f"{r.get(c, '')!s:>10}") for c in cols]
         print(" | ".join(cells))
-    print(f"init_scale_err_pct: the estimated over the true path length over the {_INIT_SPAN_S:g} s after the first "
-          "tracking; gate_scale_err_pct: the flow check's own estimate then (runtime/vio/flowcheck.py). Its "
-          "thresholds come from measured noise (GateConf) and were checked on the independent flights (dusk, "
-          "consumer IMU, no calibration) as well as on these simulated ones, not chosen on the simulated ones.")
+    print(f"init_scale_err_pct: the estimated over the true path length over the {_INIT_SPAN_S:g} s from the first "
+          f"tracked frame moving faster than {_INIT_MIN_SPEED:g} m/s; gate_scale_err_pct: the flow check's own "
+          "estimate then (runtime/vio/flowcheck.py). Its thresholds come from measured noise (GateConf) and were "
+          "checked on the independent flights (dusk, consumer IMU, no calibration) as well as on these simulated "
+          "ones, not chosen on the simulated ones.")
     for r in rows:
         for why in r.get("reasons", []):
             print(f"  {r['flight']}: {why}")

@@ -92,7 +92,7 @@ def test_two_equally_supported_places_give_no_fix() -> None:
 @pytest.mark.parametrize("compass_offset_deg,suspect", [(1.0, False), (35.0, True)])
 def test_compass_disagreement_makes_a_hypothesis_suspect(compass_offset_deg: float, suspect: bool) -> None:
     rng = np.random.default_rng(3)
-    p = _track(12, step=20.0)
+    p = _track(8, step=20.0)
     q = _mapped(p, 0.7, CENTRE) + rng.normal(0, REG_SD, p.shape)
     mon = _monitor()
     for _ in range(10):
@@ -239,3 +239,23 @@ def test_an_odometry_jump_does_not_freeze_the_estimate() -> None:
     aligned = np.array([s is FixStatus.ALIGNED for s in status])
     late = aligned & (np.arange(len(t)) > 500)
     assert late.sum() > 300 and np.max(err[late]) < 15.0
+
+
+def test_hovering_over_one_place_does_not_shrink_the_std() -> None:
+    """After a fix, the drone hovers for two minutes while every keyframe's registration of the same ground
+    carries the same 2.5 m error (the same texture and relief each time): the std must keep covering it."""
+    t, truth, p = _flight(600)
+    f = Fusion(FusionConf(), STRIDE, CENTRE, 2000.0)
+    _fly(f, t, truth, p, lambda rng, i: _registered(truth, rng, i))
+    assert f.status is FixStatus.ALIGNED
+    bias = np.array([2.5, 0.0])
+    rng = np.random.default_rng(8)
+    ratio = []
+    for k in range(1, 1201):  # 10 Hz, a keyframe every 4 s
+        tk = int((t[-1] + k / 10.0) * 1e9)
+        if k % 40 == 0:
+            z = truth[-1] + bias + rng.normal(0, 0.2, 2)
+            f.on_retrieval(tk, p[-1], truth[-1] + rng.normal(0, 10.0, (6, 2)), None, (z, 0.2**2 * np.eye(2)))
+        st = f.on_vio(tk, p[-1])
+        ratio.append(float(np.linalg.norm(st.en_map - truth[-1])) / math.sqrt(float(np.trace(st.cov))))
+    assert max(ratio) <= 3.0

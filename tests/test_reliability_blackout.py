@@ -17,6 +17,7 @@ import pytest
 
 from runtime.frames import rot_z
 from runtime.localize.fusion import Fusion, FusionConf
+from runtime.localize.integrity import IntegrityConf
 from runtime.types import FixStatus, VioStatus
 from tests.test_localize_fusion import lawnmower_truth
 
@@ -100,9 +101,11 @@ def test_without_the_vio_status_the_blackout_is_trusted_control() -> None:
     t, truth, p, status = _blackout_streams(0, v_err=0.3, a_err=0.05, speed=2.0)
     ins = (t >= BLACK[0]) & (t < BLACK[1])
     i1 = int(np.flatnonzero(ins)[-1])
-    err, sd, _st, _acc = _fly(Fusion(FusionConf(), STRIDE, CENTRE, 2000.0), t, truth, p, None)
+    # the paper's anchoring (first trusted alignment), so that the slow drone is aligned before the blackout
+    conf = FusionConf(integrity=IntegrityConf(enabled=False))
+    err, sd, _st, _acc = _fly(Fusion(conf, STRIDE, CENTRE, 2000.0), t, truth, p, None)
     assert sd[i1] < 3.0 and np.any(err[ins] > 3 * sd[ins])
-    err, sd, _st, _acc = _fly(Fusion(FusionConf(), STRIDE, CENTRE, 2000.0), t, truth, p, status)
+    err, sd, _st, _acc = _fly(Fusion(conf, STRIDE, CENTRE, 2000.0), t, truth, p, status)
     assert np.all(err[ins] <= 3 * sd[ins]) and sd[i1] > 5.0
 
 
@@ -148,6 +151,7 @@ def test_restarting_vio_placeholder_pose_is_held_not_applied() -> None:
         s = f.on_vio(int(t[i] * 1e9), np.zeros(3), VioStatus.INITIALISING)
         sds.append(math.sqrt(s.cov[0, 0] + s.cov[1, 1]))
         assert np.linalg.norm(s.en_map - x0) < 5.0  # held, not thrown to the odom origin
-    assert f.counts.odometry_jumps >= 19 and np.all(np.diff(sds) > 0)
+    # one discontinuity (to the placeholder), then the placeholder's own steps (none)
+    assert f.counts.odometry_jumps == 1 and np.all(np.diff(sds) > 0)
     assert np.linalg.norm(truth[419] - s.en_map) <= 3 * sds[-1]  # ~16 m flown while held: inside 3 sigma
 

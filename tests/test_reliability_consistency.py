@@ -136,6 +136,7 @@ def test_fusion_measures_the_odometry_drift_between_fixes() -> None:
     on, f_on = _fly(1.10, FusionConf())
     off, f_off = _fly(1.10, dataclasses.replace(FusionConf(), drift=DriftConf(enabled=False)))
     assert len(on) > 1000 and np.mean(on > 3.0) < 0.01 and 0.05 < f_on <= 0.15
-    assert f_off == pytest.approx(0.02) and np.mean(off > 3.0) > 0.3
+    # (the integrity monitor puts part of the over-confident stretch in doubt: those rows are not aligned)
+    assert f_off == pytest.approx(0.02) and np.mean(off > 3.0) > 0.25
     good, f_good = _fly(1.0, FusionConf())
     assert f_good < 0.03 and np.mean(good > 3.0) < 0.01  # as honest as the measured case (one seed: not 0 exactly)

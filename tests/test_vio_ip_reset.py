@@ -1,9 +1,10 @@
 """The VIO+IP baseline survives a VIO reset: it re-anchors on the true pose when the restarted VIO tracks again, as
 the paper's baseline would, instead of dead-reckoning on from a pose it never sees the truth of again.
 
-The odometry is the flight's truth, recorded (``RecordedOdometry``), with a reset injected: a RESET frame, a second
-of INITIALISING frames at the origin (what a re-initialising VIO reports), then the truth shifted by 60 m (the
-restarted window continues from the pose it held while the drone flew on)."""
+The odometry is the flight's truth, recorded (``RecordedOdometry``), with a reset injected as the estimator makes one
+(runtime.vio.pipeline): a RESET frame at the last pose, 1.5 s of INITIALISING frames at the origin while the drone
+flies on, then the new window continuing from the pose it held (continuous in the odometry frame, so it is off by the
+distance flown meanwhile)."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ from reliability_helpers import WORLD_CACHE, build_world
 from runtime.frames import quat_wxyz_to_R
 from runtime.types import VioStatus
 
-SHIFT = np.array([60.0, 0.0, 0.0])
+REINIT_S = 1.5
 
 
 @pytest.fixture(scope="module")
@@ -36,11 +37,11 @@ def _odometry_with_a_reset(fl: object, path: Path) -> tuple[np.ndarray, int, int
         T[i, :3, 3] = gt.p_enu[j] - gt.p_enu[k[0]]
     status = np.array([VioStatus.TRACKING.value] * len(t), dtype=object)
     i_reset = len(t) // 3
-    i_back = i_reset + int(round(1.0 * fl.camera.rate_hz))  # type: ignore[attr-defined]
+    i_back = i_reset + int(round(REINIT_S * fl.camera.rate_hz))  # type: ignore[attr-defined]
     status[i_reset] = VioStatus.RESET.value
     status[i_reset + 1:i_back] = VioStatus.INITIALISING.value
+    T[i_back:, :3, 3] -= T[i_back, :3, 3] - T[i_reset, :3, 3]  # resumes where it held, the flown part lost
     T[i_reset + 1:i_back] = np.eye(4)
-    T[i_back:, :3, 3] += SHIFT
     np.savez(path, t_ns=t, T_odom_body=T, status=status.astype(str))
     return t, i_reset, i_back
 
@@ -87,5 +88,7 @@ def test_vio_ip_reanchors_on_the_truth_after_a_vio_reset(world: dict[str, Path],
     err = np.hypot(*(tr.en - interpolate_truth(tr.t_ns, tt, en_t)).T)
     before, after = err[:i_reset], err[i_back:]
     assert np.median(before) < 1.0, np.median(before)  # the truth as odometry: the baseline is exact
-    # re-anchored when the VIO tracks again: the shift the restarted VIO carries is gone (not 60 m)
-    assert np.max(after) < 2.0, np.max(after)
+    # re-anchored when the VIO tracks again: the distance flown while it re-initialised is not in the error
+    flown = float(np.linalg.norm(np.diff(en_t[(tt >= t[i_reset]) & (tt <= t[i_back])], axis=0), axis=1).sum())
+    assert flown > 5.0
+    assert np.max(after) < 1.0, (np.max(after), flown)

@@ -141,9 +141,7 @@ def test_starts_in_straight_cruise_with_a_barometer(texture):
                                     with_baro=True, hover_s=0.0, ramp_s=1e-3, t_start=1.0, seed=2)
     vio, est, gt, statuses = _fly(texture, events, make_conf("default", {"use_range": False}), traj)
     first = statuses.index(VioStatus.TRACKING)
-    # seconds to TRACKING: the alignment window, a few keyframes and the flow check of the scale (2 s of 0.5 s
-    # baselines, GateConf): measured 3.0-3.3 s with it, 2.4 s before it
-    assert first / 24.0 < 4.0
+    assert first / 24.0 < 3.0  # seconds to TRACKING: the alignment window, a few keyframes
     assert vio.stats.resets == 0
     rep = drift(est, gt)
     assert rep.distance_m > 40

@@ -116,7 +116,9 @@ def takeoff(tmp_path_factory: pytest.TempPathFactory) -> Path:
         "trajectory": {"pattern": "eight", "altitude_m": 60.0, "speed_mps": SPEED, "length_m": 200.0,
                        "duration_s": 16.0, "start_hover_s": 2.0, "start_accel_mps2": 2.5, "end_hover_s": 3.0,
                        "end_decel_mps2": 9.8},
-        "camera": {"rate_hz": 10.0, "width": 160, "height": 128, "image_format": "jpg"},
+        # 320x256: at 160x128 the VIO of this start diverges while initialising (it then never passes the check:
+        # the right outcome, but not what this test is about)
+        "camera": {"rate_hz": 10.0, "width": 320, "height": 256, "image_format": "jpg"},
         "imu": {"grade": "consumer", "accel_calibration": False},
         "seed": 5}, ortho, d / "flight"))
 

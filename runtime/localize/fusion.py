@@ -139,6 +139,10 @@ class FusionConf:
     # see (VIO drift and timing between capture and fusion, tilt, relief). Without it the filter became
     # overconfident (NEES ~200) and gated out correct fixes on the e2e flight.
     registration_floor_m: float = 1.5
+    # Registrations of the same ground (keyframes closer than this in the odometry, e.g. while hovering) share
+    # their error (the same texture, the same relief, the same tile): the k-th one's covariance is scaled by k,
+    # so repeating a view does not shrink the std as independent fixes would.
+    same_ground_m: float = 15.0
     blind: BlindConf = field(default_factory=BlindConf)
     drift: DriftConf = field(default_factory=DriftConf)
     # when a window alignment may anchor the filter and when a fix is in doubt (runtime.localize.integrity)
@@ -240,6 +244,7 @@ class Fusion:
         self.in_camera_gap = False
         self._gap_marker: tuple[int, int] | None = None
         self._jumps: deque[tuple[int, F64]] = deque(maxlen=64)  # odometry discontinuities (time, jump)
+        self._reg_ground: deque[F64] = deque(maxlen=16)  # odom positions of the recent registration fixes
         if baseline is Baseline.VIO_IP and initial_pose is None:
             raise ValueError("the vio-ip baseline needs the initial pose")
 
@@ -344,6 +349,7 @@ class Fusion:
         for k in self.window:
             k.p_odom = k.p_odom + J
         self.integrity.shift(J[:2])
+        self._reg_ground = deque((g + J[:2] for g in self._reg_ground), maxlen=self._reg_ground.maxlen)
         if self.alignment is not None:
             self.alignment = replace(self.alignment, t=self.alignment.t - self.alignment.rotate(J))
         if self._guess is not None:
@@ -510,7 +516,7 @@ class Fusion:
             q, C, kind = np.asarray(registered[0], float)[:2], np.asarray(registered[1], float)[:2, :2], \
                 Corrector.REGISTRATION
             self._measure_drift(int(t_capture_ns), pc, q, C)
-            C = C + self.conf.registration_floor_m**2 * np.eye(2)
+            C = (C + self.conf.registration_floor_m**2 * np.eye(2)) * self._same_ground(pc)
         self._guess = (q.copy(), C.copy(), pc.copy(), int(t_capture_ns))
         self.window.append(_Kf(t_capture_ns, pc, q.copy(), C.copy()))
         if not self._blind_at(t_capture_ns):  # a frame the VIO could not track is no evidence for a hypothesis
@@ -519,6 +525,12 @@ class Fusion:
         self._realign(t_capture_ns)
         self._instant_update(pc, q, C, kind, t_capture_ns)
         return obs
+
+    def _same_ground(self, p_capture: F64) -> float:
+        """1 + the recent registration fixes of the same ground as ``p_capture`` (odom)."""
+        near = sum(1 for p in self._reg_ground if float(np.linalg.norm(p - p_capture[:2])) < self.conf.same_ground_m)
+        self._reg_ground.append(p_capture[:2].copy())
+        return float(1 + near)
 
     def on_registration(self, t_capture_ns: int, p_odom_capture: F64, en_map: F64, cov: F64) -> bool:
         """A registration fix arriving separately from its keyframe's retrieval: refines that keyframe's
@@ -536,6 +548,7 @@ class Fusion:
         self._p_last = None
         self._guess = None
         self._last_fix = None  # a new odom frame (and a new VIO's scale): the drift is measured afresh
+        self._reg_ground.clear()
         self._drift_samples.clear()
         self.drift_frac = float(self.conf.ekf.drift_frac)
         if self.baseline in (Baseline.VPR_ONLY,):

@@ -74,7 +74,8 @@ class IntegrityConf:
     lambda_max: float = 20.0  # the most one keyframe can count for (likelihood ratio)
     gate_prob: float = 0.997  # a keyframe agrees with a hypothesis inside this Mahalanobis gate
     min_support: int = 6
-    min_extent_strides: float = 3.0
+    # three distinct tile positions: hovering over one look-alike is one piece of evidence, not several
+    min_extent_strides: float = 2.0
     min_turn_deg: float = 30.0
     min_recent_ratio: float = 0.5
     recent_agree: int = 2  # the newest keyframes must all agree: a false cluster is local in time

@@ -97,6 +97,7 @@ class LoopState:
     last_var: float = 0.0  # its east variance (progress lines)
     next_progress_s: float = 0.0
     stopping: bool = False  # a limit is reached: read on only until the waiting keyframes are resolved
+    vio_ip_restart: bool = False  # VIO+IP: the VIO reset; re-anchor on the truth once it tracks again
     interrupted: bool = False
 
 
@@ -310,16 +311,7 @@ class FrameLoop:
         # A VIO reset keeps the odometry frame continuous (runtime.vio.pipeline), so the alignment stays.
         st.n_resets += f.status is VioStatus.RESET
         if conf.baseline is Baseline.VIO_IP:
-            # VIO+IP restarts with the VIO: re-anchored on the true pose of the first frame the restarted VIO
-            # tracks again, as at its start (the re-initialising VIO holds its position while the drone moves, and
-            # its new window's scale is not the old one's); without this the baseline never sees the truth again
-            if f.status is VioStatus.RESET:
-                self._vio_ip_restart = True
-            elif getattr(self, "_vio_ip_restart", False) and f.status in (VioStatus.TRACKING, VioStatus.DEGRADED):
-                self._vio_ip_restart = False
-                anchor = ip_alignment(initial_pose_from_truth(self._truth_flight, self._pack, f.t_ns), f.T_odom_body)
-                assert anchor is not None
-                fusion.restart_vio_ip(anchor, f.p_odom)
+            self._vio_ip_after_reset(f, fusion)
         self._remember(f.t_ns, f.p_odom)
         if self.worker is not None:
             if f.keyframe:
@@ -331,6 +323,19 @@ class FrameLoop:
         td = time.perf_counter()
         self.timer.add("fusion+write", td - tc)
         self.frame_latency.add(td - f.arrive)
+
+    def _vio_ip_after_reset(self, f: Pending, fusion: Fusion) -> None:
+        """VIO+IP restarts with the VIO: re-anchored on the true pose of the first frame the restarted VIO tracks
+        again, as at its start (the re-initialising VIO holds its position while the drone moves, and its new
+        window's scale is not the old one's); without this the baseline never sees the truth again."""
+        st = self.state
+        if f.status is VioStatus.RESET:
+            st.vio_ip_restart = True
+        elif st.vio_ip_restart and f.status in (VioStatus.TRACKING, VioStatus.DEGRADED):
+            st.vio_ip_restart = False
+            anchor = ip_alignment(initial_pose_from_truth(self._truth_flight, self._pack, f.t_ns), f.T_odom_body)
+            assert anchor is not None
+            fusion.restart_vio_ip(anchor, f.p_odom)
 
     def _start_fusion(self, f: Pending) -> Fusion:
         conf, g = self.conf, self.geometry

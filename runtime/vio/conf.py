@@ -195,9 +195,9 @@ class GateConf:
     # the disagreement, in its measured sigmas, beyond which the scale is wrong: 3 (a 2-D normal exceeds it 1.1 % of
     # the time; the sigma is measured on the flight, so a noisier sensor widens the gate with it)
     max_z: float = 3.0
-    # the gate passes only once the window's motion resolves the scale this well: 1/3 of the smallest gross scale
-    # error seen at initialisation on the independent flights (1.3x), so that one is outside 3 sigmas; at rest the
-    # scale is not observed and the first start waits for motion
+    # the gate passes only once the window's motion resolves the scale this well, so that a 1.3x scale is outside 3
+    # sigmas (the independent flights started 18 % and 34 % off over their first 2 s of motion, 1.3x and 2.7x in
+    # earlier reports); at rest the scale is not observed and the first start waits for motion
     max_rel_sigma: float = 0.1
     # floors of the sigma: the flat-ground flow metric's own accuracy in a tilted cruise (0.0 +- 0.3 %, measured for
     # initialise.velocity_from_flow) with a 3x margin; and at rest a tenth of a pixel of de-rotation error over the

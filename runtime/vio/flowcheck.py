@@ -13,10 +13,11 @@ whatever the baseline. Measured on the independent flights (consumer IMU, 0.45 r
 de-rotated flow of one 50 ms frame pair at hover is +-0.4 px, i.e. +-2 m/s at 70 m; over 0.5 s the same attitude
 error is a tenth of that in velocity.
 
-The noise is measured, not assumed: the scatter of the differences (VIO minus flow) over the gate's window (the
-VIO's displacement is smooth, so the scatter is the flow metric's own noise, a noisier camera or IMU raises it at
-once) and the spread of the height the rangefinder saw over the window (its noise and the relief under the
-footprint, which the flat-ground metric does not model), with a floor (``GateConf.min_rel_sigma``).
+The noise is measured, not assumed: the scatter of the difference (VIO minus flow) about a straight line over the
+gate's window (the flow metric's own noise and the VIO's: a noisier camera or IMU raises it at once, while a
+diverging window's growing error is a trend and does not) and the spread of the height the rangefinder saw over the
+window (its noise and the relief under the footprint, which the flat-ground metric does not model), with floors
+(``GateConf``).
 """
 
 from __future__ import annotations
@@ -158,6 +159,15 @@ class ScaleGate:
                 return s.d_flow / s.dt_s, s.dt_s
         return None
 
+    @staticmethod
+    def _scatter(ss: list[FlowSample], x: F64) -> float:
+        """The scatter (both axes, m/s) of ``x`` about a straight line in time over the window."""
+        tm = np.array([0.5 * (s.t0_ns + s.t1_ns) for s in ss]) * 1e-9
+        A = np.column_stack([np.ones(len(ss)), tm - tm.mean()])
+        coef, *_ = np.linalg.lstsq(A, x, rcond=None)
+        res = x - A @ coef
+        return float(np.sqrt(np.sum(res**2) / max(len(ss) - 2, 1)))
+
     def velocity_now(self, t_ns: int) -> tuple[F64, float]:
         """The flow velocity at ``t_ns`` from a straight-line fit over the window (an accelerating start lags the
         window's mean by half its span) and its sigma: twice the mean's at the end of the fit."""
@@ -184,8 +194,10 @@ class ScaleGate:
         n_eff = max(1.0, (ss[-1].t1_ns - ss[0].t0_ns) * 1e-9 / c.baseline_s)
         e_mean, v_mean = e.mean(axis=0), vf.mean(axis=0)
         speed = float(np.linalg.norm(v_mean))
-        scatter = float(np.sqrt(np.sum(e.var(axis=0, ddof=1))))  # both axes together
-        self.noise_mps = scatter / math.sqrt(2.0)
+        # the noise of the difference about its trend: the flow's and the VIO's own, but not a drift of the
+        # difference, which is what the gate tests (a diverging window's growing error must not widen its own gate)
+        scatter = self._scatter(ss, e)
+        self.noise_mps = self._scatter(ss, vf) / math.sqrt(2.0)
         rel_h = float(agl.std() / agl.mean())
         # the random part (what more motion resolves) decides observability; a barometer's height over ground has a
         # systematic part too (the terrain against the take-off point), which only widens the gate
