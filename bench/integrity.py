@@ -13,10 +13,12 @@ track mixed in, replayed with ``--retrievals`` on the run's own VIO poses; such 
 registration, so these rows score the tile-level filter, alignment and EKF against the unchanged replay).
 
     python bench/integrity.py [--quick] [--flights NAME,...] [--work DIR] [--shared DIR] [--pack KEY=PACK]
+                              [--rerun | --cached]
     python bench/integrity.py --list
 
 Packs, flights and runs are cached under ``--work`` (default ``build/bench-integrity``) and reused; a run
-is redone only when its resolved configuration changes. ``--pack autzen=PATH`` uses a pack built elsewhere.
+is redone only when its resolved configuration changes (``--rerun``: always, after a code change; ``--cached``:
+never, only scored). ``--pack autzen=PATH`` uses a pack built elsewhere.
 Targets: 0 s confidently wrong on every flight, σ-consistency >= 99 %, first fix < 30 s where the map allows.
 """
 
@@ -58,6 +60,7 @@ class Ctx:
     quick: bool
     packs_given: dict[str, Path] = field(default_factory=dict)
     cached: bool = False  # score the runs already in the work dir; build, simulate and run nothing
+    rerun: bool = False  # redo finished runs: their configuration can be the same while the code changed
 
     @property
     def runs(self) -> Path:
@@ -329,6 +332,8 @@ def run(ctx: Ctx, row: Row, flight: Path, pack: Path, extra: list[str]) -> Path:
            "--out", str(out), "--sync-vpr", "--quiet", *extra]
     if ctx.quick:
         cmd += ["--max-duration-s", "45"]
+    if ctx.rerun:
+        cmd.append("--overwrite")
     t0 = time.perf_counter()
     p = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if p.returncode != 0:
@@ -378,8 +383,9 @@ def result(row: Row, out: Path, doc: dict[str, Any], flight: Path, pack: Path) -
     m = score(out, flight, pack)
     return {"row": row.name, "group": row.group, "map": row.map_desc, "flight": row.flight_desc,
             "flight_path": str(flight), "pack": str(pack), "run": str(out), "metrics": m.to_dict(),
+            "run_finished_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime((out / "run.json").stat().st_mtime)),
             "first_fix_s_reported": doc.get("first_fix_s"), "counts": doc.get("counts"),
-            "config": doc.get("config")}
+            "version": doc.get("version"), "config": doc.get("config")}
 
 
 # --- report ---------------------------------------------------------------------------------------------
@@ -464,6 +470,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pack", action="append", default=[], metavar="KEY=PACK",
                     help=f"use an existing pack for KEY (one of {', '.join(PACKS)})")
     ap.add_argument("--cached", action="store_true", help="score the runs already in WORK; run nothing")
+    ap.add_argument("--rerun", action="store_true",
+                    help="redo every run (packs and flights stay cached): one table on one state of the code")
     ap.add_argument("--json", type=Path, default=None, help="default: WORK/integrity[-quick].json")
     a = ap.parse_args(argv)
     every = rows()
@@ -481,7 +489,7 @@ def main(argv: list[str] | None = None) -> int:
     chosen = [r for r in every if (r.name in with_names if with_names else (r.quick or not a.quick))]
     os.nice(10)  # a background benchmark: the machine is shared
     ctx = Ctx(a.work.absolute(), a.shared.absolute(), a.quick, {k: Path(v).absolute() for k, v in given.items()},
-              a.cached)
+              a.cached, a.rerun)
     ctx.runs.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     results = []

@@ -21,14 +21,19 @@ OPTIONS = {"queries": "QUERIES", "image": "QUERIES", "agl": "QUERIES", "heading"
 @error_boundary
 def eval_vpr(
     pack: Annotated[Path, typer.Argument(help="Map pack with descriptors.")],
-    queries: Annotated[Path, typer.Argument(help="CSV: image, lat, lon[, heading, agl].")],
+    queries: Annotated[
+        Path, typer.Argument(help="CSV: image, lat, lon[, heading, agl, roll_deg, pitch_deg (body attitude)].")
+    ],
     camera: Annotated[Path | None, typer.Option("--camera", help="sensor.yaml for rows with agl.")] = None,
     threshold: Annotated[
         float | None, typer.Option("--threshold", help="Correct within this many metres [stride/2].")
     ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the full result as JSON.")] = False,
 ) -> None:
-    """Recall@1/5/10, Top-3@5 and per-query latency of the pack on images with known positions."""
+    """Recall@1/5/10, Top-3@5 and per-query latency of the pack on images with known positions.
+
+    Rows with roll_deg/pitch_deg (the body's aerospace roll and pitch, degrees, as `foundloc query --roll
+    --pitch`) are orthorectified with that attitude; rows without them, as nadir."""
     from mapbuild.evaluation import evaluate
 
     with ConfigError.renamed(OPTIONS):
