@@ -259,3 +259,27 @@ def test_hovering_over_one_place_does_not_shrink_the_std() -> None:
         st = f.on_vio(tk, p[-1])
         ratio.append(float(np.linalg.norm(st.en_map - truth[-1])) / math.sqrt(float(np.trace(st.cov))))
     assert max(ratio) <= 3.0
+
+
+def test_bad_integrity_settings_are_refused_by_name() -> None:
+    from runtime.errors import ConfigError
+    from runtime.localize.conf import resolve_run_conf
+
+    for setting, value in (("gate_prob", 1.5), ("min_support", "x"), ("min_lr", 0.5), ("evidence", 0)):
+        with pytest.raises(ConfigError, match=f"pipeline.fusion.integrity.{setting}"):
+            resolve_run_conf({"pipeline": {"fusion": {"integrity": {setting: value}}}})
+    with pytest.raises(ConfigError, match="pipeline.compass_probe_after"):
+        resolve_run_conf({"pipeline": {"compass_probe_after": 0}})
+
+
+def test_a_compass_probe_turns_the_query_heading() -> None:
+    """A probe offset turns the compass heading the keyframe is orthorectified with, and says so."""
+    from runtime.localize.fusion import HeadingSource
+    from runtime.localize.query import QueryJob, _headings
+
+    job = QueryJob(0, 0, np.zeros((2, 2), np.uint8), np.eye(3), np.zeros(3), 70.0, None, 30.0)
+    (plain,), src = _headings(job, 0.0, 4)
+    assert src is HeadingSource.COMPASS
+    (turned,), src = _headings(QueryJob(**{**job.__dict__, "compass_offset_deg": 20.0}), 0.0, 4)
+    assert src is HeadingSource.COMPASS_PROBE
+    assert math.degrees(math.remainder(plain - turned, 2 * math.pi)) == pytest.approx(20.0)

@@ -11,6 +11,7 @@ command maps them to its options.
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +20,7 @@ from typing import Any
 from runtime.config import coerce_fields, resolve, to_dict
 from runtime.errors import ConfigError
 from runtime.localize.fusion import Baseline, FusionConf
+from runtime.localize.integrity import check_conf as check_integrity_conf
 from runtime.localize.keyframes import KeyframeConf
 from runtime.vio.conf import PRESETS as VIO_PRESETS
 from runtime.vio.conf import VioConf
@@ -57,6 +59,13 @@ class PipelineConf:
     registration: bool = True  # sub-tile registration of each keyframe (FULL only; beyond the paper)
     # before the track is anchored, orthorectify keyframes with the heading of the last accepted registration
     registration_heading: bool = True
+    # After this many compass-guided keyframes in a row without an accepted registration, each next one tries
+    # the compass turned by the next offset: verification holds to about 10 deg of heading error (measured on
+    # NAIP), so offsets 20 deg apart reach a compass biased by up to 50 deg; a registration then measures the
+    # bias (its heading correction) and its heading takes over. Every other probe is the compass itself, so a
+    # right compass over ground that does not register yet keeps half its keyframes. Empty: never probe.
+    compass_probe_after: int = 3
+    compass_probe_deg: tuple[float, ...] = (20.0, 0.0, -20.0, 0.0, 40.0, 0.0, -40.0, 0.0)
     vpr_stall_s: float = 30.0  # a VPR query running longer is abandoned and the worker restarted
     # once aligned, search the tiles near the fused position first (runtime.vpr.large.RegionConf: radius, weak test)
     region: RegionConf = field(default_factory=RegionConf)
@@ -144,9 +153,16 @@ def check_run_conf(conf: RunConf) -> None:
         raise ConfigError("pipeline.max_duration_s", f"must be positive, got {p.max_duration_s}")
     if p.max_frames is not None and p.max_frames < 1:
         raise ConfigError("pipeline.max_frames", f"must be at least 1, got {p.max_frames}")
+    if p.compass_probe_after < 1:
+        raise ConfigError("pipeline.compass_probe_after", f"must be at least 1, got {p.compass_probe_after}",
+                          hint="an empty pipeline.compass_probe_deg turns the probes off")
+    if not all(math.isfinite(d) and abs(d) < 180 for d in p.compass_probe_deg):
+        raise ConfigError("pipeline.compass_probe_deg", f"offsets must be finite degrees in (-180, 180), "
+                          f"got {list(p.compass_probe_deg)}")
     if conf.vpr.threads is not None and conf.vpr.threads < 1:
         raise ConfigError("vpr.threads", f"must be at least 1, got {conf.vpr.threads}")
     check_verify_conf(conf.vpr.verify, "vpr.verify")
+    check_integrity_conf(conf.pipeline.fusion.integrity, "pipeline.fusion.integrity")
 
 
 def read_conf_file(path: Path) -> dict[str, Any]:

@@ -57,6 +57,8 @@ class HeadingSource(enum.Enum):
     ALIGNMENT = "alignment"  # the trusted alignment of the odometry to the map
     REGISTRATION = "registration"  # the last accepted sub-tile registration, before the track is anchored
     COMPASS = "compass"
+    # the compass turned by a probe offset: compass-guided queries have stopped registering (a biased compass)
+    COMPASS_PROBE = "compass-probe"
     SEARCH = "search"  # none known: several headings tried, the best-scoring kept
 
 

@@ -92,6 +92,26 @@ class IntegrityConf:
     integrity_risk: float = 1e-7  # per row, for the protection level
 
 
+def check_conf(conf: IntegrityConf, name: str = "integrity") -> None:
+    """Values no run can use, named by setting (``name.field``)."""
+    from runtime.errors import ConfigError
+
+    probs = ("outlier_prob", "gate_prob", "gross_prob", "monitor_prob", "integrity_risk", "min_recent_ratio")
+    for f in probs:
+        v = getattr(conf, f)
+        if not isinstance(v, (int, float)) or not 0.0 < float(v) < 1.0:
+            raise ConfigError(f"{name}.{f}", f"must be a probability strictly between 0 and 1, got {v!r}")
+    counts = ("max_hypotheses", "evidence", "min_support", "gross_confirm", "monitor_window")
+    for f in counts:
+        v = getattr(conf, f)
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise ConfigError(f"{name}.{f}", f"must be a whole number of at least 1, got {v!r}")
+    for f in ("lambda_max", "min_lr", "suspect_factor"):
+        v = getattr(conf, f)
+        if not isinstance(v, (int, float)) or not float(v) >= 1.0:
+            raise ConfigError(f"{name}.{f}", f"must be a number of at least 1, got {v!r}")
+
+
 class Verdict(enum.Enum):
     """What one keyframe's innovation says about the fix."""
 

@@ -98,6 +98,8 @@ class LoopState:
     next_progress_s: float = 0.0
     stopping: bool = False  # a limit is reached: read on only until the waiting keyframes are resolved
     vio_ip_restart: bool = False  # VIO+IP: the VIO reset; re-anchor on the truth once it tracks again
+    compass_misses: int = 0  # compass-guided keyframes in a row without an accepted registration
+    compass_probes: int = 0  # probe offsets tried (the next one is compass_probe_deg[compass_probes % n])
     interrupted: bool = False
 
 
@@ -263,6 +265,8 @@ class FrameLoop:
             src = "none" if r.heading_source is None else r.heading_source.value
             st.heading_sources[src] = st.heading_sources.get(src, 0) + 1
             reg = r.registered
+            if r.heading_source in (HeadingSource.COMPASS, HeadingSource.COMPASS_PROBE):
+                st.compass_misses = 0 if reg is not None else st.compass_misses + 1
             if d.item.compass_deg is not None:
                 fusion.on_compass(compass_yaw_map_odom(d.item.compass_deg, d.item.R_odom_body, self._convergence))
             fusion.on_retrieval(d.item.t_ns, d.item.p_odom, r.en_map, r.scores, reg)
@@ -352,7 +356,16 @@ class FrameLoop:
         agl = agl if agl is not None else f.agl_vio
         yaw_mb, source = fusion.query_heading(math.atan2(T[1, 0], T[0, 0]), registration=self.conf.registration_heading)
         return QueryJob(f.t_ns, f.index, f.image, T[:3, :3].copy(), f.p_odom, agl, yaw_mb, self.heading.value(f.t_ns),
-                        source if source is not None else HeadingSource.ALIGNMENT, search_prior(fusion))
+                        source if source is not None else HeadingSource.ALIGNMENT, search_prior(fusion),
+                        self._compass_offset() if yaw_mb is None else 0.0)
+
+    def _compass_offset(self) -> float:
+        """The compass probe offset for the next compass-guided keyframe (0 while the compass registers)."""
+        st, probes = self.state, self.conf.compass_probe_deg
+        if not probes or st.compass_misses < self.conf.compass_probe_after:
+            return 0.0
+        st.compass_probes += 1
+        return float(probes[(st.compass_probes - 1) % len(probes)])
 
     def _remember(self, t_ns: int, p_odom: F64) -> None:
         """A row's odom position (late measurements reach back to it), then the external retrievals due by then."""

@@ -40,6 +40,7 @@ class QueryJob:
     compass_deg: float | None
     heading_source: HeadingSource = HeadingSource.ALIGNMENT  # where yaw_map_body came from
     prior: tuple[F64, F64] | None = None  # fused (en, cov) after a trusted alignment: region search first
+    compass_offset_deg: float = 0.0  # added to the compass heading (a probe past a compass bias)
 
 
 @dataclass(frozen=True)
@@ -192,7 +193,8 @@ def _headings(job: QueryJob, convergence: float, n_rot: int) -> tuple[list[float
     if job.yaw_map_body is not None:
         return [job.yaw_map_body], job.heading_source
     if job.compass_deg is not None:
-        return [math.pi / 2 - math.radians(job.compass_deg) + convergence], HeadingSource.COMPASS
+        source = HeadingSource.COMPASS_PROBE if job.compass_offset_deg else HeadingSource.COMPASS
+        return [math.pi / 2 - math.radians(job.compass_deg + job.compass_offset_deg) + convergence], source
     return [2 * math.pi * i / n_rot for i in range(n_rot)], HeadingSource.SEARCH
 
 
