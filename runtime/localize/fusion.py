@@ -684,7 +684,7 @@ class Fusion:
         kept = [k for k in self.window if k.t_ns >= since_ns]
         self.window.clear()
         self.window.extend(kept)
-        self.integrity.keep_since(since_ns)
+        self.integrity.doubt_since(since_ns)
 
     def _anchor(self, al: Alignment, z: F64, R: F64, t_ns: int) -> None:
         if self.ekf is not None:

@@ -65,30 +65,35 @@ RIVAL_MIN = 3  # keyframes a rival hypothesis is fitted from
 
 @dataclass(frozen=True)
 class IntegrityConf:
-    """Settings of the hypothesis test and the monitor (module docstring)."""
+    """Settings of the hypothesis test and the monitor (module docstring).
+
+    The gates and the monitor's thresholds are chi-square quantiles of the measured covariances, not distances.
+    The evidence counts were set from the tile geometry and checked, not fitted, on the independent Autzen
+    flight at dusk (with, without and with a +30 deg compass), the generated hard set (canopy, town, fields
+    across years, dusk) and replays with injected false-positive clusters (``bench/integrity.py``)."""
 
     enabled: bool = True  # False: the window's first trusted alignment anchors (the paper's behaviour)
-    max_hypotheses: int = 4
+    max_hypotheses: int = 4  # kept at a time (the anchored one always among them)
     evidence: int = 24  # keyframes kept as evidence (a rigid fit holds over a few hundred metres of VIO)
     outlier_prob: float = 0.3  # prior share of keyframes whose VPR observation is a false positive
     lambda_max: float = 20.0  # the most one keyframe can count for (likelihood ratio)
     gate_prob: float = 0.997  # a keyframe agrees with a hypothesis inside this Mahalanobis gate
-    min_support: int = 6
+    min_support: int = 6  # agreeing keyframes: one more than the window alignment's own minimum
     # three distinct tile positions: hovering over one look-alike is one piece of evidence, not several
     min_extent_strides: float = 2.0
-    min_turn_deg: float = 30.0
-    min_recent_ratio: float = 0.5
+    min_turn_deg: float = 30.0  # a turn this large halves the extent needed (it exposes a wrong yaw)
+    min_recent_ratio: float = 0.5  # of the keyframes since the hypothesis' first supporter
     recent_agree: int = 2  # the newest keyframes must all agree: a false cluster is local in time
-    min_lr: float = 1000.0
-    distinct_yaw_deg: float = 10.0
-    distinct_strides: float = 0.5
+    min_lr: float = 1000.0  # likelihood ratio over the best distinct rival
+    distinct_yaw_deg: float = 10.0  # hypotheses closer than this in yaw and ...
+    distinct_strides: float = 0.5  # ... than this on the evidence are the same
     compass_sigmas: float = 3.0
     compass_floor_deg: float = 3.0  # a magnetometer's error beyond its scatter (soft iron, local field)
-    suspect_factor: float = 2.0
-    gross_prob: float = 1.0 - 1e-6
-    gross_confirm: int = 3
-    monitor_window: int = 5
-    monitor_prob: float = 0.999
+    suspect_factor: float = 2.0  # support, extent and margin multiplier for a yaw the compass contradicts
+    gross_prob: float = 1.0 - 1e-6  # chi-square(2) quantile of a gross innovation
+    gross_confirm: int = 3  # keyframes within which a second, agreeing gross innovation confirms the first
+    monitor_window: int = 5  # keyframes of the sustained test
+    monitor_prob: float = 0.999  # its chi-square(2 W) quantile
     integrity_risk: float = 1e-7  # per row, for the protection level
 
 
@@ -227,6 +232,7 @@ class IntegrityMonitor:
         self._nis: deque[float] = deque(maxlen=max(int(conf.monitor_window), 1))
         self._gross_age: int | None = None  # keyframes since the last gross innovation
         self._gross_nu: tuple[F64, F64] | None = None  # that innovation and its covariance
+        self._doubt_ns: int | None = None  # the fix is in doubt since this keyframe (support counts from it)
         self._gate = float(chi2.ppf(conf.gate_prob, df=2))
         self._gross = float(chi2.ppf(conf.gross_prob, df=2))
         w = max(int(conf.monitor_window), 1)
@@ -260,18 +266,18 @@ class IntegrityMonitor:
         for h in self.hypotheses:
             h.alignment = replace(h.alignment, t=h.alignment.t - h.alignment.rotate(J))
 
-    def keep_since(self, t_ns: int) -> None:
-        """Drop the evidence before ``t_ns`` (it agreed with a fix now in doubt)."""
-        kept = [e for e in self.evidence if e.t_ns >= t_ns]
-        self.evidence.clear()
-        self.evidence.extend(kept)
-        self._score_all()
+    def doubt_since(self, t_ns: int) -> None:
+        """The fix is in doubt from the keyframe at ``t_ns`` on: the next fix must be earned on support from
+        then on, while the older evidence still scores the rivals (so a look-alike seen right after a false
+        alarm cannot outscore the alignment that explained everything before it)."""
+        self._doubt_ns = int(t_ns)
 
     def on_odometry_reset(self) -> None:
         """A new odom frame: the evidence and hypotheses no longer apply."""
         self.evidence.clear()
         self.hypotheses.clear()
         self.compass.clear()
+        self._doubt_ns = None
         self._reset_monitor()
 
     def on_compass(self, yaw_map_odom: float) -> None:
@@ -302,6 +308,7 @@ class IntegrityMonitor:
             return None
         self.counts.confirmations += 1
         self.counts.suspect_confirmations += int(suspect)
+        self._doubt_ns = None
         self.anchored = h.ident
         self._reset_monitor()
         self.anchored = h.ident
@@ -321,9 +328,13 @@ class IntegrityMonitor:
 
     def _earned(self, h: Hypothesis, factor: float) -> bool:
         c = self.conf
-        n = int(h.support.sum())
-        spread = h.extent_m >= c.min_extent_strides * self.stride * factor or (
-            h.extent_m >= 0.5 * c.min_extent_strides * self.stride * factor and h.turn_deg >= c.min_turn_deg)
+        since = np.array([e.t_ns >= (self._doubt_ns or 0) for e in self.evidence], bool)
+        support = h.support & since if len(since) == len(h.support) else h.support
+        n = int(support.sum())
+        p = np.array([e.p_odom for e in self.evidence])[support] if n else np.zeros((0, 2))
+        extent, turn = _extent(p), _turn_deg(p)
+        spread = extent >= c.min_extent_strides * self.stride * factor or (
+            extent >= 0.5 * c.min_extent_strides * self.stride * factor and turn >= c.min_turn_deg)
         recent = h.support[-c.recent_agree:] if c.recent_agree > 0 else h.support[:0]
         return bool(n >= math.ceil(c.min_support * factor) and spread and h.recent_ratio >= c.min_recent_ratio
                     and len(recent) == c.recent_agree and recent.all()
