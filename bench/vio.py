@@ -264,6 +264,18 @@ def _drop_calibration(flight: Path) -> None:
         f.write_text(yaml.safe_dump(d, sort_keys=False))
 
 
+def _sim_map(root: Path) -> Path:
+    """The generated 1.2 km map the simulated flights of this bench fly over (made once under ``root``)."""
+    from mapbuild.synthmap import SynthMapConf
+    from mapbuild.synthmap import run as synth_map
+
+    root.mkdir(parents=True, exist_ok=True)
+    ortho = root / "map1200.tif"
+    if not ortho.exists():
+        synth_map(SynthMapConf(size_m=1200, gsd=0.5, seed=1), ortho)
+    return ortho
+
+
 def _sim_matrix(root: Path, patterns: list[str] | None, seeds: int, duration: float,
                 rate_hz: float = 24.0, grades: tuple[str, ...] = ("industrial",),
                 calibs: tuple[bool, ...] = (True,)) -> list[Path]:
@@ -274,13 +286,8 @@ def _sim_matrix(root: Path, patterns: list[str] | None, seeds: int, duration: fl
     keyframes), the IMU stays at 200 Hz, and the frontend tracks twice the image motion per frame.
     ``grades`` x ``calibs``: the IMU grades and whether the flight carries an accelerometer calibration."""
     from mapbuild.simulate import run as simulate
-    from mapbuild.synthmap import SynthMapConf
-    from mapbuild.synthmap import run as synth_map
 
-    root.mkdir(parents=True, exist_ok=True)
-    ortho = root / "map1200.tif"
-    if not ortho.exists():
-        synth_map(SynthMapConf(size_m=1200, gsd=0.5, seed=1), ortho)
+    ortho = _sim_map(root)
     out = []
     # seed-major: an interrupted run has every route at least once
     for seed in range(seeds):
@@ -478,13 +485,8 @@ def _takeoff_flights(root: Path, accels: list[float], seeds: int, duration: floa
     at the end; a consumer IMU without an accelerometer calibration, 640x512 at 20 Hz, 70 m (the independent
     flights' sensors and altitude)."""
     from mapbuild.simulate import run as simulate
-    from mapbuild.synthmap import SynthMapConf
-    from mapbuild.synthmap import run as synth_map
 
-    root.mkdir(parents=True, exist_ok=True)
-    ortho = root / "map1200.tif"
-    if not ortho.exists():
-        synth_map(SynthMapConf(size_m=1200, gsd=0.5, seed=1), ortho)
+    ortho = _sim_map(root)
     out = []
     for seed in range(seeds):
         for accel in accels:

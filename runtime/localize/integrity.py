@@ -74,7 +74,9 @@ class IntegrityConf:
 
     enabled: bool = True  # False: the window's first trusted alignment anchors (the paper's behaviour)
     max_hypotheses: int = 4  # kept at a time (the anchored one always among them)
-    evidence: int = 24  # keyframes kept as evidence (a rigid fit holds over a few hundred metres of VIO)
+    # keyframes kept as evidence: the rivals are scored on all of it (a look-alike must outweigh everything the
+    # true alignment explained, not only the last window), with the drift over the distance in each gate
+    evidence: int = 64
     outlier_prob: float = 0.3  # prior share of keyframes whose VPR observation is a false positive
     lambda_max: float = 20.0  # the most one keyframe can count for (likelihood ratio)
     gate_prob: float = 0.997  # a keyframe agrees with a hypothesis inside this Mahalanobis gate
