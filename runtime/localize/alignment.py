@@ -170,7 +170,7 @@ def align_window(
     res = q - (p @ R.T + t)
     rms = float(np.sqrt(np.mean(np.sum(res[inl] ** 2, axis=1))))
     cov = fit_covariance(p[inl], C[inl], yaw, res[inl], w[inl])
-    extent = _extent(p[inl])
+    extent = track_extent(p[inl])
     margin = _margin(hyps, int(inl.sum()), yaw, t, thr, p)
     cnt = int(inl.sum())
     trusted = bool(
@@ -234,7 +234,7 @@ def fit_covariance(p: F64, C: F64, yaw: float, res: F64, w: F64) -> F64:
     return cov
 
 
-def _extent(p: F64) -> float:
+def track_extent(p: F64) -> float:
     """Largest distance between two positions (sets the lever arm that makes yaw observable)."""
     if len(p) < 2:
         return 0.0

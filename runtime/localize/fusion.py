@@ -521,7 +521,8 @@ class Fusion:
             C = (C + self.conf.registration_floor_m**2 * np.eye(2)) * self._same_ground(pc)
         self._guess = (q.copy(), C.copy(), pc.copy(), int(t_capture_ns))
         self.window.append(_Kf(t_capture_ns, pc, q.copy(), C.copy()))
-        if not self._blind_at(t_capture_ns):  # a frame the VIO could not track is no evidence for a hypothesis
+        # (a frame the VIO could not track is no evidence for a hypothesis)
+        if self.conf.integrity.enabled and not self._blind_at(t_capture_ns):
             self.integrity.drift_frac = self.drift_frac
             self.integrity.on_keyframe(t_capture_ns, pc, q, C)
         self._realign(t_capture_ns)

@@ -57,7 +57,14 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.stats import chi2
 
-from runtime.localize.alignment import AlignConf, Alignment, align_window, fit_covariance, procrustes_yaw
+from runtime.localize.alignment import (
+    AlignConf,
+    Alignment,
+    align_window,
+    fit_covariance,
+    procrustes_yaw,
+    track_extent,
+)
 
 F64 = NDArray[np.float64]
 RIVAL_MIN = 3  # keyframes a rival hypothesis is fitted from
@@ -150,8 +157,6 @@ class Hypothesis:
     alignment: Alignment
     log_l: float = 0.0
     support: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, bool))
-    extent_m: float = 0.0
-    turn_deg: float = 0.0
     recent_ratio: float = 0.0
     compass_suspect: bool = False
 
@@ -334,7 +339,7 @@ class IntegrityMonitor:
         support = h.support & since if len(since) == len(h.support) else h.support
         n = int(support.sum())
         p = np.array([e.p_odom for e in self.evidence])[support] if n else np.zeros((0, 2))
-        extent, turn = _extent(p), _turn_deg(p)
+        extent, turn = track_extent(p), _turn_deg(p)
         spread = extent >= c.min_extent_strides * self.stride * factor or (
             extent >= 0.5 * c.min_extent_strides * self.stride * factor and turn >= c.min_turn_deg)
         recent = h.support[-c.recent_agree:] if c.recent_agree > 0 else h.support[:0]
@@ -469,19 +474,8 @@ class IntegrityMonitor:
         lam = np.clip((1.0 - c.outlier_prob) * dens * self.area + c.outlier_prob, c.outlier_prob, c.lambda_max)
         h.log_l = float(np.sum(np.log(lam)))
         h.support = d2 <= self._gate
-        p = np.array([e.p_odom for e in self.evidence])
-        sp = p[h.support]
-        h.extent_m = _extent(sp)
-        h.turn_deg = _turn_deg(sp)
         first = int(np.argmax(h.support)) if h.support.any() else len(h.support)
         h.recent_ratio = float(h.support[first:].mean()) if first < len(h.support) else 0.0
-
-
-def _extent(p: F64) -> float:
-    if len(p) < 2:
-        return 0.0
-    d = p[:, None, :] - p[None, :, :]
-    return float(np.sqrt(np.max(np.sum(d * d, axis=-1))))
 
 
 def _turn_deg(p: F64, min_step_m: float = 10.0) -> float:
