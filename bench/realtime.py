@@ -6,15 +6,20 @@ over a generated orthophoto; the full pipeline runs on it as ``foundloc run`` do
 for the worker instead of dropping keyframes), frames decoded ahead by the prefetch thread. The process is
 pinned to ``--cores`` CPUs (2, the payload's budget) when the machine has more.
 
-Printed: the real-time factor (flight time / wall time; target >= 1), the frame path's CPU time per frame
-(target <= one frame period), the per-stage p50 / p99 of ``run.json`` (read, VIO, fusion+write, frame
-latency, VPR query, VPR latency), the ATE against the truth and the time to first fix, and the load
-average before and after (a loaded machine understates the factor: re-run it idle).
+Printed: the real-time factor (flight time / wall time; target >= 3), the frame path's CPU time per frame
+(target <= one frame period), the frame latency p99 (target <= 50 ms; the time a replay as fast as possible
+waits for room in the VPR queue is not the frame's and is reported apart as ``replay_wait``), the ATE
+against the truth and the time to first fix, the per-stage profile, and the load average before and after
+(a loaded machine understates the factor: re-run it idle).
 
     python bench/realtime.py                # ~3-5 min on 2 idle cores the first time (map, pack, flight
                                             # are cached under --work), ~1 min afterwards
     python bench/realtime.py --realtime     # also paced at sensor rate: late frames, dropped keyframes
     python bench/realtime.py --profile      # cProfile of the frame path (main thread) into WORK/run.prof
+    python bench/realtime.py --pack P --flight F   # a flight and pack of your own (e.g. one made elsewhere)
+
+Every run prints a profile: per stage, the thread it runs on, its CPU time per run and per camera frame, and
+its wall p50/p99 (``run.json`` ``timings`` and ``cpu_timings``).
 """
 
 from __future__ import annotations
@@ -31,7 +36,26 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")  # the VPR worker's numpy / torch:
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-STAGES = ["read", "vio", "fusion+write", "frame_latency", "vpr_query", "vpr_latency"]
+# the profile's rows: (run.json stage, thread, what it is), frame path first, then the keyframe's VPR
+PROFILE = [
+    ("vio", "frame", "VIO, all of it"),
+    ("vio.frontend", "frame", "  front end: KLT tracking, keyframe choice"),
+    ("vio.backend", "frame", "  back end: smoother update (keyframes)"),
+    ("fusion.retrievals", "frame", "fusion of finished queries: filter, alignment, integrity"),
+    ("fusion+write", "frame", "EKF predict/update + output row"),
+    ("frame_latency", "frame", "frame latency: arrival to row written"),
+    ("vpr.heading_search", "VPR", "heading search (no heading known)"),
+    ("vpr.prepare", "VPR", "orthorectify the keyframe"),
+    ("vpr.extract", "VPR", "ViT backbone"),
+    ("vpr.vlad", "VPR", "VLAD + PCA"),
+    ("vpr.search", "VPR", "index search"),
+    ("vpr.screen", "VPR", "coarse correlation screen"),
+    ("vpr.verify", "VPR", "spatial verification"),
+    ("vpr.register", "VPR", "sub-tile registration"),
+    ("vpr_query", "VPR", "keyframe query, all of it"),
+    ("vpr_latency", "VPR", "keyframe submitted to result ready"),
+    ("replay_wait", "frame", "replay waiting for room in the VPR queue (not in live runs)"),
+]
 
 
 def prepare(work: Path, duration_s: float, seed: int) -> tuple[Path, Path]:
@@ -112,30 +136,45 @@ def measure(pack: Path, flight: Path, out: Path, realtime: bool, profile: bool,
 
 def table(r: dict[str, Any], label: str) -> str:
     doc = r["doc"]
-    period_ms = 1e3 / 24.0
+    period_ms = 1e3 * float(doc["flight_duration_s"]) / max(r["frames"] - 1, 1)  # the camera's frame period
     rtf = float(doc["real_time_factor"])
     fp_ms = 1e3 * r["main_cpu_s"] / max(r["frames"], 1)
     c = doc["counts"]
+    lat_p99 = float(doc["timings"].get("frame_latency", {}).get("p99_ms", float("nan")))
     lines = [f"### {label}", "", "| Figure | Value | Target | Ratio (value/target) |", "|---|---|---|---|",
              f"| real-time factor (flight {doc['flight_duration_s']:.1f} s / wall {r['wall_s']:.1f} s) | "
-             f"{rtf:.2f} | >= 1.00 | {rtf:.2f} |",
+             f"{rtf:.2f} | >= 3.00 | {rtf / 3:.2f} |",
              f"| frame path CPU per frame (main thread: VIO + fusion + output) | {fp_ms:.1f} ms | "
              f"<= {period_ms:.1f} ms | {fp_ms / period_ms:.2f} |",
+             f"| frame latency p99 (arrival to row written) | {lat_p99:.1f} ms | <= 50 ms | {lat_p99 / 50:.2f} |",
              f"| process CPU / wall (cores busy on average) | {r['cpu_s'] / r['wall_s']:.2f} | <= 2 | "
              f"{r['cpu_s'] / r['wall_s'] / 2:.2f} |",
              f"| time to first fix | {r['ttff_s']:.1f} s | < 60 s | {r['ttff_s'] / 60:.2f} |",
              f"| ATE mean from the first fix | {r['ate_mean_m']:.2f} m | <= 15 m | {r['ate_mean_m'] / 15:.2f} |",
-             "", "| Stage | n | p50 ms | p99 ms | max ms |", "|---|---|---|---|---|"]
-    for s in STAGES:
-        t = doc["timings"].get(s)
-        if t:
-            p99 = f"{t['p99_ms']:.1f}" if "p99_ms" in t else "n/a"
-            lines.append(f"| {s} | {t['n']} | {t['p50_ms']:.1f} | {p99} | {t['max_ms']:.1f} |")
+             "", *profile(doc, r["frames"])]
     lines += ["", f"keyframes submitted {c['keyframes_submitted']}, dropped {c['keyframes_dropped']}, "
               f"late frames {c['late_frames']}, VIO resets {c['vio_resets']}; load average "
               f"{'/'.join(f'{x:.2f}' for x in r['load'][0])} before, "
               f"{'/'.join(f'{x:.2f}' for x in r['load'][1])} after"]
     return "\n".join(lines)
+
+
+def profile(doc: dict[str, Any], frames: int) -> list[str]:
+    """Per stage: its thread, how often it ran, its CPU time per run and per camera frame (the CPU of the thread
+    that ran it: what it costs the machine), and its wall time p50/p99 (what it costs the latency)."""
+    wall, cpu = doc["timings"], doc.get("cpu_timings", {})
+    lines = ["| Stage | thread | n | CPU ms per run | CPU ms per frame | wall p50 ms | wall p99 ms |",
+             "|---|---|---|---|---|---|---|"]
+    for name, thread, what in PROFILE:
+        t = wall.get(name)
+        if not t or not t.get("n"):
+            continue
+        c = cpu.get(name, {})
+        per_run = f"{c['mean_ms']:.1f}" if c.get("n") else "n/a"
+        per_frame = f"{c['mean_ms'] * c['n'] / max(frames, 1):.2f}" if c.get("n") else "n/a"
+        lines.append(f"| {name}: {what} | {thread} | {t['n']} | {per_run} | {per_frame} | {t['p50_ms']:.1f} | "
+                     f"{t.get('p99_ms', float('nan')):.1f} |")
+    return lines
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -149,6 +188,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cores", type=int, default=2, help="CPUs to pin the run to (the payload has 2)")
     ap.add_argument("--realtime", action="store_true", help="also run paced at sensor rate (adds the flight time)")
     ap.add_argument("--profile", action="store_true", help="cProfile the frame path into WORK/runs/*.prof")
+    ap.add_argument("--pack", type=Path, help="time this pack instead of the generated one (with --flight)")
+    ap.add_argument("--flight", type=Path, help="time this flight recording instead of the generated one")
     ap.add_argument("--quick", action="store_true", help="a 30 s flight (for make bench QUICK=1)")
     ap.add_argument("--vio-presets", nargs="+", default=["realtime", "default"],
                     help="VIO presets to run (runtime.vio.conf.PRESETS); realtime is the one built for 24 Hz")
@@ -157,17 +198,19 @@ def main(argv: list[str] | None = None) -> int:
         a.duration = min(a.duration, 30.0)
     cores = pin(a.cores)
     t0 = time.perf_counter()
-    pack, flight = prepare(a.work, a.duration, a.seed)
+    if (a.pack is None) != (a.flight is None):
+        ap.error("--pack and --flight go together (a flight of your own over a pack of your own)")
+    pack, flight = (a.pack, a.flight) if a.pack is not None else prepare(a.work, a.duration, a.seed)
     print(f"data ready ({time.perf_counter() - t0:.0f} s); running the pipeline on {cores} core(s) ...", flush=True)
     runs = [("as fast as possible (replay waits for VPR: every keyframe queried)", False)]
     if a.realtime:
         runs.append(("paced at sensor rate (--realtime: stale keyframes dropped)", True))
     for preset in a.vio_presets:
         for label, rt in runs:
-            out = a.work / "runs" / f"{preset}-{'realtime' if rt else 'fast'}"
+            out = a.work / "runs" / f"{flight.name}-{preset}-{'realtime' if rt else 'fast'}"
             r = measure(pack, flight, out, rt, a.profile, preset)
             print()
-            print(table(r, f"foundloc run --vio-preset {preset}, 24 Hz 640x512, {label}"))
+            print(table(r, f"foundloc run --vio-preset {preset}, {flight.name}, {label}"))
     print(f"\n({time.perf_counter() - t0:.0f} s in all; command: python bench/realtime.py "
           f"{' '.join(argv if argv is not None else sys.argv[1:])})")
     return 0

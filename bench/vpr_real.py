@@ -13,7 +13,8 @@ are views of every *other* year, cut at random positions and headings off the ti
 whose image-up is the heading, bilinear from the year's bands 1-3), retrieved with the runtime's own
 :meth:`runtime.vpr.retrieval.Retriever.query`. Modes: ``known`` (heading given, the runtime's normal case
 with VIO/compass heading), ``north`` (views already north-up: no rotation), ``unknown`` (heading not given:
-the runtime tries ``query.n_rotations`` headings).
+the runtime's heading search, the whole-map screen every ``verify.heading_search_deg``; with
+``--verify orientation-vlad-heading`` VLAD over ``query.n_rotations`` headings instead, unverified).
 
 "Mild" pairs are those taken within three weeks of the same day of the year (same point in the growing
 season; still other years, crops, water levels and cameras); "all" is all pairs. The worst pair is the
@@ -226,10 +227,13 @@ def verify_conf(name: str) -> Any:
 
     if name == "orientation-30":
         return VerifyConf(coarse_k=0, vlad_weight=1.0)
+    if name == "orientation-vlad-heading":
+        return VerifyConf(heading_search_deg=0.0)
     return VerifyConf(method=Verification(name))
 
 
-VERIFY_LABELS = {"orientation": "", "orientation-30": " (top 30 verified, no screen)", "none": " (VLAD only)"}
+VERIFY_LABELS = {"orientation": "", "orientation-30": " (top 30 verified, no screen)", "none": " (VLAD only)",
+                 "orientation-vlad-heading": " (unknown heading: VLAD over n_rotations, not the screen)"}
 
 
 def time_queries(pack: Path, queries: Sequence[Query], n: int, verify: Any = None) -> float:
@@ -578,7 +582,8 @@ def main(argv: list[str] | None = None) -> int:
         "--verify",
         default="orientation,none",
         help="rankings, comma-separated of orientation (the product's: coarse screen + verification), "
-        "orientation-30 (the VLAD top 30 verified, no screen), none (VLAD only) [orientation,none]",
+        "orientation-30 (the VLAD top 30 verified, no screen), orientation-vlad-heading (an unknown heading "
+        "searched by VLAD, not the screen), none (VLAD only) [orientation,none]",
     )
     ap.add_argument(
         "--seed",

@@ -1,6 +1,7 @@
-"""A complete map pack in one go: tiles, VLAD vocabulary, tile descriptors and search index (the stages of
-:mod:`mapbuild.tiling`, :mod:`mapbuild.vocabulary`, :mod:`mapbuild.description`, in process or on a Dask
-cluster through :mod:`mapbuild.distributed`). Each stage shows a progress bar with an ETA."""
+"""A complete map pack in one go: tiles, the overview mosaic, VLAD vocabulary, tile descriptors and search
+index (the stages of :mod:`mapbuild.tiling`, :mod:`mapbuild.overview`, :mod:`mapbuild.vocabulary`,
+:mod:`mapbuild.description`, in process or on a Dask cluster through :mod:`mapbuild.distributed`). Each
+stage shows a progress bar with an ETA."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from mapbuild import description, distributed, tiling, vocabulary
+from mapbuild import description, distributed, overview, tiling, vocabulary
 from mapbuild.progress import progress_bar
 from runtime.features.extractor import make_extractor
 from runtime.pack import MapPack
@@ -76,6 +77,7 @@ def _run(
 
         cut = distributed.tile_cutter(client) if client is not None else None
         res = tiling.run(tconf, orthos, out, overwrite=overwrite, log=say, on_batch=on_batch, cut=cut)
+    overview.run(Path(res.path), overwrite=overwrite, quiet=quiet, log=say)
     fits = client is None and vocabulary.cache_fits(MapPack.open(res.path), extractor)  # workers extract their own
     cache: dict[int, np.ndarray] | None = {} if fits else None
     vocabulary.run(

@@ -14,6 +14,7 @@ from mapbuild.commands import inspect as inspect_cmd
 from mapbuild.commands import simulate as simulate_cmd
 from mapbuild.commands import synthmap as synthmap_cmd
 from mapbuild.commands import tile as tile_cmd
+from mapbuild.commands import upgrade as upgrade_cmd
 from mapbuild.commands import validate as validate_cmd
 from mapbuild.commands import vocab as vocab_cmd
 from mapbuild.commands import weights as weights_cmd
@@ -54,6 +55,7 @@ app.command("inspect")(inspect_cmd.inspect)
 app.command("export")(export_cmd.export)
 app.command("synth-map")(synthmap_cmd.synth_map)
 app.command("export-onnx")(export_onnx_cmd.export_onnx)
+app.command("upgrade")(upgrade_cmd.upgrade)
 
 
 def main() -> None:

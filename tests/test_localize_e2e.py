@@ -88,6 +88,13 @@ def test_end_to_end_kidnapped_start(world: dict[str, Path], full_run: Path) -> N
     assert ev["fraction_aligned"] > 0.4
     assert (full_run / "trajectory.png").stat().st_size > 10_000 and (full_run / "error.png").is_file()
     assert {"vio", "fusion+write", "frame_latency", "vpr_query"} <= set(doc["timings"])
+    # the profile: every stage of the frame path and of the keyframe query, in CPU and wall time
+    cpu, wall = doc["cpu_timings"], doc["timings"]
+    assert {"vio", "vio.frontend", "vio.backend", "fusion.retrievals", "fusion+write", "vpr_query", "vpr.prepare",
+            "vpr.extract", "vpr.vlad", "vpr.search", "vpr.screen", "vpr.verify", "vpr.register"} <= set(cpu)
+    for name, c in cpu.items():  # one thread's CPU time is at most the wall time it took
+        assert c["n"] == wall[name]["n"] and c["mean_ms"] <= 1.05 * wall[name]["mean_ms"] + 1.0, name
+    assert cpu["vio.frontend"]["n"] == cpu["vio"]["n"] > cpu["vio.backend"]["n"]
     tum = (full_run / "trajectory.tum").read_text().splitlines()[1:]
     assert len(tum) == n and all(len(line.split()) == 8 for line in tum)
 
@@ -133,12 +140,14 @@ def test_wrong_alignment_is_detected_and_recovered(world: dict[str, Path], full_
 
     pack = MapPack.open(world["pack"], verify=False)
     items = read_retrievals(full_run / "retrievals.csv")
-    t0 = items[0].t_ns
     shift = np.array([5 * STRIDE, 3 * STRIDE])  # the first keyframes all look like a place 233 m away
+    # seven: enough to earn a fix; a stream that comes after must outnumber them by min_support before it
+    # may (runtime.localize.integrity: a look-alike stream can come first or last), so more would leave the
+    # true stream too little of this 60 s flight
     planted = []
-    for r in items:
+    for i, r in enumerate(items):
         ids = r.tile_ids
-        if (r.t_ns - t0) * 1e-9 < 20.0:
+        if i < 7:
             en = np.stack([pack.tiles.easting[ids], pack.tiles.northing[ids]], 1) + shift
             ids = np.array([pack.nearest_tile(e, n) for e, n in en])
         planted.append((r.t_ns, ids, r.scores))
@@ -160,7 +169,12 @@ def test_wrong_alignment_is_detected_and_recovered(world: dict[str, Path], full_
     err = evaluate_run(out, world["flight"], world["pack"], plots=False).evaluation.errors
     assert err[first] > 150.0  # it anchored on the wrong place first ...
     assert doc["counts"]["lost_events"] >= 1 and doc["counts"]["reanchors"] >= 1  # ... noticed ...
-    assert tr.status[-1] is FixStatus.ALIGNED and float(np.mean(err[-50:])) < 25.0  # ... and recovered
+    # ... and recovered: a fix again, right wherever it is held (when it comes depends on which keyframes the
+    # replayed retrievals happen to rank best, so the test holds the fix to being right, not to a time)
+    lost = tr.status.index(FixStatus.LOST, first)
+    again = [i for i in range(lost, len(tr.status)) if tr.status[i] is FixStatus.ALIGNED]
+    assert again and tr.status[-1] is FixStatus.ALIGNED
+    assert float(np.max(err[again])) < 25.0
 
 
 def test_output_survives_kill_mid_run(world: dict[str, Path], full_run: Path) -> None:

@@ -214,6 +214,50 @@ def test_registration_heading_orients_the_next_queries(world: dict[str, Path], k
     assert len(fed) >= 2 and max(fed) < 3.0  # ... the registration heading corrects
 
 
+def test_without_a_compass_the_screen_finds_the_heading(world: dict[str, Path], kidnapped: tuple[Path, Any],
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    """No compass folder and nothing anchored yet: the first keyframes' heading is searched by the whole-map
+    screen, which finds it within one search step, and the registrations that follow orient the next ones."""
+    from runtime.flight import Flight
+    from runtime.localize import pipeline as pl
+    from runtime.localize.fusion import HeadingSource
+    from runtime.localize.vio_ip import initial_pose_from_truth
+    from runtime.pack import MapPack
+    from runtime.vpr.verify import VerifyConf
+
+    flight = world["dir"] / "flight_no_compass"
+    shutil.copytree(world["flight"], flight)
+    shutil.rmtree(flight / "mav0" / "heading0")
+    found: list[tuple[Any, Any]] = []
+    real = pl.make_query
+
+    def recording(pack: Any, fl: Any, conf: Any) -> Any:
+        q = real(pack, fl, conf)
+
+        def query(job: Any) -> Any:
+            r = q(job)
+            found.append((job, r))
+            return r
+
+        return query
+
+    monkeypatch.setattr(pl, "make_query", recording)
+    odo = pl.RecordedOdometry(kidnapped[0] / "odometry.npz")
+    doc = pl.run(pl.PipelineConf(sync_vpr=True), pl.RunInputs(world["pack_a"], flight, world["dir"] / "no_compass"),
+                 odometry=odo)
+    fl = Flight.open(flight)
+    pack = MapPack.open(world["pack_a"], verify=False)
+    searched = [(j, r) for j, r in found if r.heading_source is HeadingSource.SEARCH]
+    assert searched and searched[0][0] is found[0][0] and found[0][0].compass_deg is None
+    step = VerifyConf().heading_search_deg
+    errs = []
+    for job, r in searched:
+        d = r.yaw_map_body - initial_pose_from_truth(fl, pack, job.t_ns)[1]
+        errs.append(abs(math.degrees(math.atan2(math.sin(d), math.cos(d)))))
+    assert sum(e <= step for e in errs) >= max(1, len(errs) // 2)
+    assert doc["counts"]["heading_sources"].get("registration", 0) >= 2
+
+
 def test_registration_yaw_sign_convention() -> None:
     from runtime.frames import rot_z
     from runtime.localize.fusion import HeadingSource

@@ -89,6 +89,23 @@ def test_two_equally_supported_places_give_no_fix() -> None:
     assert h is not None and abs(math.remainder(h.alignment.yaw - 0.3, 2 * math.pi)) < math.radians(3)
 
 
+def test_a_displaced_copy_with_more_keyframes_does_not_win_on_likelihood() -> None:
+    """Eight keyframes on the true track, then ten on a copy of it displaced 300 m (a look-alike track,
+    consistent with the odometry): the copy's likelihood margin passes ``min_lr``, but the true track
+    contests it (it alone explains eight keyframes), so neither earns a fix."""
+    rng = np.random.default_rng(5)
+    p = _track(18, step=20.0, turn_deg=40.0)
+    true_q = _mapped(p, 0.5, CENTRE) + rng.normal(0, REG_SD, p.shape)
+    fake_q = _mapped(p, 0.5, CENTRE + np.array([300.0, 0.0])) + rng.normal(0, REG_SD, p.shape)
+    q = np.where((np.arange(len(p)) < 8)[:, None], true_q, fake_q)
+    mon = _monitor()
+    _feed(mon, p, q)
+    best = mon.ranked()[0]
+    assert mon.margin(best) >= math.log(mon.conf.min_lr)  # the likelihood alone would fix on the copy
+    assert mon.contested(best)
+    assert mon.confirmed() is None
+
+
 @pytest.mark.parametrize("compass_offset_deg,suspect", [(1.0, False), (35.0, True)])
 def test_compass_disagreement_makes_a_hypothesis_suspect(compass_offset_deg: float, suspect: bool) -> None:
     rng = np.random.default_rng(3)

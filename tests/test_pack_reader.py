@@ -52,6 +52,12 @@ def test_reader_exposes_grid_table_images_and_lookup(pack_path: Path) -> None:
     img = p.tile_image(7)
     assert img.shape == (32, 32, 3) and img.dtype == np.uint8
     assert p.tile_images([1, 2]).shape == (2, 32, 32, 3) and p.tile_thumb(0).shape == (8, 8, 3)
+    # batched reads (a chunk decoded once) give each row in the order asked, repeats included
+    ids = [9, 2, 2, 23, 0, 10]
+    for name, batch in (("tiles/images", p.tile_images), ("tiles/thumbs", p.tile_thumbs)):
+        arr = p.array(name)
+        np.testing.assert_array_equal(batch(ids), np.stack([np.asarray(arr[i]) for i in ids]))
+    assert p.tile_thumbs([]).shape == (0, 8, 8, 3)
     e, n = t.easting[12] + 3.0, t.northing[12] - 4.0
     assert p.nearest_tile(e, n) == 12
     assert p.nearest_tiles(e, n, k=3)[0] == 12 and len(p.nearest_tiles(e, n, k=3)) == 3

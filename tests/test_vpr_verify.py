@@ -122,13 +122,37 @@ def test_verification_lifts_recall_across_years(pack_2018: Path, raster_2020: tu
     assert hits["verified"] >= 0.75 * len(places)
 
 
-def test_no_heading_or_no_verification_keeps_the_vlad_order(pack_2018: Path, raster_2020: tuple) -> None:
-    r = Retriever.from_pack(pack_2018)
+def test_no_heading_and_no_screen_search_keeps_the_vlad_order(pack_2018: Path, raster_2020: tuple) -> None:
+    r = Retriever.from_pack(pack_2018, verify=VerifyConf(heading_search_deg=0.0))
+    assert not r.verifier.searches_heading
     e, n, _ = _places(r, 1)[0]
     img = _view(raster_2020, e, n, 0.0)
-    res = r.query(img, k=5)  # heading unknown: the headings are searched, nothing is verified
-    assert res.verified is None
+    res = r.query(img, k=5)  # heading unknown: VLAD over n_rotations headings, nothing is verified
+    assert res.verified is None and res.heading_found is None
     assert np.all(np.diff(res.scores) <= 1e-6)
+
+
+def test_the_heading_search_finds_the_heading_and_the_place_across_years(
+        pack_2018: Path, raster_2020: tuple) -> None:
+    """2020 views at unknown headings against the 2018 map: the whole-map screen's best heading is within one
+    search step of the true one for most views, and the query verified at it puts a tile within 300 m
+    first for most views, more often than the VLAD search over ``n_rotations`` headings."""
+    searched = Retriever.from_pack(pack_2018)
+    plain = Retriever.from_pack(pack_2018, verify=VerifyConf(heading_search_deg=0.0))
+    step = searched.verifier.conf.heading_search_deg
+    places = _places(searched, 16)
+    right_heading = hits = vlad_hits = 0
+    for e, n, h in places:
+        img = _view(raster_2020, e, n, h)
+        res = searched.query(img, k=5)
+        assert res.heading_found is not None and res.verified is not None
+        assert res.heading_found.score >= res.heading_found.runner_up
+        right_heading += abs(math.remainder(res.heading_deg - h, 360.0)) <= step
+        hits += bool(np.hypot(*(res.en_map[0] - [e, n])) <= 300.0)
+        vlad_hits += bool(np.hypot(*(plain.query(img, k=5).en_map[0] - [e, n])) <= 300.0)
+    # (24 such views: 16 headings right, 17 places within 300 m first, against 7 for the VLAD search)
+    assert right_heading >= 0.6 * len(places)
+    assert hits > vlad_hits and hits >= 0.6 * len(places)
 
 
 def test_rerank_orders_by_correlation_and_breaks_ties_by_vlad() -> None:
@@ -213,12 +237,27 @@ def test_foundloc_query_reports_the_verified_ranking(pack_2018: Path, raster_202
     assert out["verified"] is True and len(out["results"]) == 3
     assert all("verify_score" in row and "nadir_easting" in row for row in out["results"])
     assert [row["rank"] for row in out["results"]] == [1, 2, 3]
+    assert out["heading_search"] is None  # the heading was given
+    res = CliRunner().invoke(app, ["query", "--pack", str(pack_2018), str(path), "-k", "3"])
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout)
+    assert out["heading_given"] is False and out["verified"] is True
+    found = out["heading_search"]
+    assert found["heading_deg"] == out["heading_deg"] and found["score"] >= found["runner_up"]
+    # several images: one answer each, in order, from one loaded pack
+    res = CliRunner().invoke(app, ["query", "--pack", str(pack_2018), str(path), str(path), "--heading", str(h),
+                                   "-k", "2"])
+    assert res.exit_code == 0, res.output
+    many = json.loads(res.stdout)
+    assert isinstance(many, list) and len(many) == 2
+    assert [r["tile_id"] for r in many[0]["results"]] == [r["tile_id"] for r in many[1]["results"]]
 
 
 @pytest.mark.parametrize(("setting", "value"), [("top_k", 0), ("angles_deg", []), ("vlad_weight", -1.0),
                                                 ("max_view_px", 4), ("coarse_k", -1), ("coarse_view_px", 4),
                                                 ("coarse_vlad_weight", float("nan")), ("coarse_blur_px", -1.0),
-                                                ("whole_map_mpx", -1.0)])
+                                                ("whole_map_mpx", -1.0), ("heading_search_deg", 120.0),
+                                                ("heading_search_deg", float("nan"))])
 def test_unusable_verification_settings_are_refused_by_name(setting: str, value: object) -> None:
     from runtime.errors import ConfigError
     from runtime.localize.conf import resolve_run_conf

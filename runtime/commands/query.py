@@ -1,4 +1,4 @@
-"""``foundloc query --pack PACK IMAGE``: the top-k map tiles for one camera image, as JSON on stdout
+"""``foundloc query --pack PACK IMAGE...``: the top-k map tiles for camera images, as JSON on stdout
 (the query itself: :mod:`runtime.vpr.query`)."""
 
 from __future__ import annotations
@@ -72,7 +72,9 @@ def run_query(
 
 @error_boundary
 def query(
-    image: Annotated[Path, typer.Argument(help="Camera image (nadir-looking, or tilted by --roll/--pitch).")],
+    image: Annotated[list[Path], typer.Argument(
+        help="Camera image (nadir-looking, or tilted by --roll/--pitch); several share the options and one "
+             "loaded pack.")],
     pack: PackOpt,
     heading: Annotated[
         float | None, typer.Option("--heading", help="Image-up direction, deg clockwise from north.")
@@ -89,8 +91,12 @@ def query(
 ) -> None:
     """Retrieve the map tiles that look most like IMAGE (top-k, best first) and print them as JSON.
 
+    Several images: a JSON list of their answers, in order, from one loaded pack.
+
     With --heading, the VLAD shortlist is re-ranked by spatial verification against the pack's tile images
-    (JSON: verified, verify_score, nadir_easting/northing).
+    (JSON: verified, verify_score, nadir_easting/northing). Without it, the heading is searched: on a map
+    small enough to screen at once, the heading whose view best matches anywhere on the map is verified
+    (JSON: heading_search).
 
     IMAGE is taken as nadir unless --roll/--pitch give the attitude it was taken at: the vehicle body's
     aerospace roll and pitch in degrees, as an autopilot logs them (PX4 vehicle_attitude, DJI
@@ -99,6 +105,12 @@ def query(
     forward). For a gimbal camera at gimbal pitch G (-90 = nadir) with the default mount, give the gimbal
     yaw as --heading, roll 0 and pitch 90 + G (a body-fixed nadir camera looks back when the nose goes
     down). The view is then centred on the point below the camera (JSON: attitude)."""
-    res = run_query(pack, image, heading=heading, agl=agl, camera=camera, k=k, precision=precision, onnx=onnx,
-                    roll=roll, pitch=pitch)
-    typer.echo(json.dumps(res, indent=2))
+    retriever = None
+    if len(image) > 1:  # one pack and model for all of them
+        from runtime.vpr import query as vq
+
+        with ConfigError.renamed(OPTIONS):
+            retriever = vq.open_retriever(pack, precision=precision, onnx_model=onnx)
+    answers = [run_query(pack, path, heading=heading, agl=agl, camera=camera, k=k, precision=precision, onnx=onnx,
+                         roll=roll, pitch=pitch, retriever=retriever) for path in image]
+    typer.echo(json.dumps(answers[0] if len(answers) == 1 else answers, indent=2))

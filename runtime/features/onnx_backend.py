@@ -25,7 +25,7 @@ from runtime.errors import ConfigError, ExtractorMismatchError, WeightsError
 from runtime.features.base import ExtractorConf, ForwardKind, check_identity, resize_rgb
 
 if TYPE_CHECKING:
-    from runtime.features.extractor import ViTExtractor
+    from runtime.features.vit_extractor import ViTExtractor
 
 F32 = NDArray[np.float32]
 U8 = NDArray[np.uint8]

@@ -49,8 +49,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import eigh
-from scipy.stats import chi2
 
 F64 = NDArray[np.float64]
 _J = np.array([[0.0, -1.0], [1.0, 0.0]])
@@ -83,6 +81,8 @@ class PositionEkf:
         self.conf = conf
         self.x = np.asarray(x0, float).reshape(2).copy()
         self.P = np.asarray(P0, float).reshape(2, 2).copy()
+        from scipy.stats import chi2  # lazily: scipy.stats is most of a short command's start-up
+
         self.gate = float(chi2.ppf(conf.gate_prob, df=2))
         # Odometry since the reference epoch (module docstring): the drift covariance ``_V`` in ``P`` is
         # recomputed from the displacement ``_D`` (odom frame) and the path length ``_L``.
@@ -187,6 +187,8 @@ class PositionEkf:
         else:
             # The drift keeps growing from where it is, scaled down only as far as the posterior needs so
             # that P - V stays PSD (largest s^2 <= 1 with P - s^2 V >= 0: a generalized eigenvalue).
+            from scipy.linalg import eigh
+
             s2 = min(1.0, float(eigh(self.P, self._V + 1e-12 * np.eye(2), eigvals_only=True)[0])) * (1.0 - 1e-9)
             s2 = max(s2, 0.0)
             self._D, self._L, self._V = self._D * math.sqrt(s2), self._L * math.sqrt(s2), self._V * s2

@@ -20,7 +20,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from sklearn.cluster import DBSCAN
 
 F64 = NDArray[np.float64]
 
@@ -82,6 +81,8 @@ def filter_candidates(
     else:
         if stride_m <= 0:
             raise ValueError(f"stride_m must be positive, got {stride_m}")
+        from sklearn.cluster import DBSCAN  # lazily: sklearn is most of a short command's start-up
+
         labels = DBSCAN(eps=conf.eps_strides * stride_m, min_samples=conf.min_samples).fit_predict(en)
         labels = labels.astype(np.int64)
         clusters = [c for c in np.unique(labels) if c >= 0]

@@ -29,6 +29,10 @@ A fix is earned (:meth:`IntegrityMonitor.confirmed`) by the best hypothesis when
   is not one to fly on),
 - ``log L(best) - log L(runner-up) >= log(min_lr)``, the runner-up being the best *distinct* hypothesis
   (another place or a yaw ``distinct_yaw_deg`` apart) or, when there is none, a hypothesis with no support;
+- the runner-up does not *contest* it: when the runner-up alone explains ``min_support`` keyframes that the
+  best does not (a repeated structure, a displaced look-alike track: a systematic confusion, whose
+  keyframes are not independent evidence), the best must explain ``min_support`` more of its own, whatever
+  the likelihood ratio says;
 - and, where a compass exists, the hypothesis' yaw agrees with the compass within ``compass_sigmas`` times
   the compass noise measured in flight (:class:`CompassTrack`). A disagreeing yaw is *suspect*: the fix then
   needs ``suspect_factor`` times the support, extent and margin (a biased compass must not stop a fix, and a
@@ -55,7 +59,6 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.stats import chi2
 
 from runtime.localize.alignment import (
     AlignConf,
@@ -167,6 +170,7 @@ class IntegrityCounts:
     confirmations: int = 0
     suspect_confirmations: int = 0  # fixes earned against the compass (with the stricter evidence)
     compass_rejections: int = 0  # confirmations held back because the yaw disagreed with the compass
+    contested: int = 0  # keyframes at which a rival's own support held the best hypothesis back
     gross: int = 0
     sustained: int = 0
     takeovers: int = 0
@@ -240,6 +244,8 @@ class IntegrityMonitor:
         self._gross_age: int | None = None  # keyframes since the last gross innovation
         self._gross_nu: tuple[F64, F64] | None = None  # that innovation and its covariance
         self._doubt_ns: int | None = None  # the fix is in doubt since this keyframe (support counts from it)
+        from scipy.stats import chi2  # lazily: scipy.stats is most of a short command's start-up
+
         self._gate = float(chi2.ppf(conf.gate_prob, df=2))
         self._gross = float(chi2.ppf(conf.gross_prob, df=2))
         w = max(int(conf.monitor_window), 1)
@@ -294,10 +300,30 @@ class IntegrityMonitor:
     def ranked(self) -> list[Hypothesis]:
         return sorted(self.hypotheses, key=lambda h: -h.log_l)
 
+    def rival(self, h: Hypothesis) -> Hypothesis | None:
+        """The best hypothesis distinct from ``h`` (None when there is none)."""
+        rivals = [o for o in self.hypotheses if o is not h and not self._same(o.alignment, h.alignment)]
+        return max(rivals, key=lambda o: o.log_l, default=None)
+
     def margin(self, h: Hypothesis) -> float:
         """``log L(h)`` minus that of the best hypothesis distinct from it (0 when there is none)."""
-        rivals = [o.log_l for o in self.hypotheses if o is not h and not self._same(o.alignment, h.alignment)]
-        return h.log_l - max(rivals + [0.0])
+        r = self.rival(h)
+        return h.log_l - max(r.log_l if r is not None else 0.0, 0.0)
+
+    def contested(self, h: Hypothesis, factor: float = 1.0) -> bool:
+        """A distinct rival explains ``min_support`` keyframes that ``h`` does not, and ``h`` does not explain
+        ``min_support`` more of its own: a systematic confusion (a repeated structure, a displaced look-alike
+        track) rather than scattered false positives. Its keyframes are then not independent evidence, so
+        the likelihood ratio, which counts each as such, cannot settle between the two. All the evidence
+        counts, after a doubt too: a stream that explains the present is no more likely the truth than one
+        that explained the past (a false stream can come first or last), so it must outnumber it."""
+        r = self.rival(h)
+        if r is None or len(r.support) != len(h.support):
+            return False
+        need = math.ceil(self.conf.min_support * factor)
+        theirs = int(np.sum(r.support & ~h.support))
+        ours = int(np.sum(h.support & ~r.support))
+        return theirs >= need and ours - theirs < need
 
     def confirmed(self) -> Hypothesis | None:
         """The hypothesis that has earned a fix, or None (module docstring)."""
@@ -312,6 +338,7 @@ class IntegrityMonitor:
         if not self._earned(h, factor):
             if suspect and self._earned(h, 1.0):
                 self.counts.compass_rejections += 1
+            self.counts.contested += int(self.contested(h, factor))
             return None
         self.counts.confirmations += 1
         self.counts.suspect_confirmations += int(suspect)
@@ -335,7 +362,7 @@ class IntegrityMonitor:
 
     def _earned(self, h: Hypothesis, factor: float) -> bool:
         c = self.conf
-        since = np.array([e.t_ns >= (self._doubt_ns or 0) for e in self.evidence], bool)
+        since = self._since()
         support = h.support & since if len(since) == len(h.support) else h.support
         n = int(support.sum())
         p = np.array([e.p_odom for e in self.evidence])[support] if n else np.zeros((0, 2))
@@ -345,7 +372,11 @@ class IntegrityMonitor:
         recent = h.support[-c.recent_agree:] if c.recent_agree > 0 else h.support[:0]
         return bool(n >= math.ceil(c.min_support * factor) and spread and h.recent_ratio >= c.min_recent_ratio
                     and len(recent) == c.recent_agree and recent.all()
-                    and self.margin(h) >= factor * math.log(c.min_lr))
+                    and self.margin(h) >= factor * math.log(c.min_lr) and not self.contested(h, factor))
+
+    def _since(self) -> NDArray[np.bool_]:
+        """Which keyframes of the evidence count towards a fix: those since the doubt (all without one)."""
+        return np.array([e.t_ns >= (self._doubt_ns or 0) for e in self.evidence], bool)
 
     def _compass_suspect(self, h: Hypothesis) -> bool:
         est = self.compass.estimate()

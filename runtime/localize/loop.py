@@ -139,10 +139,13 @@ class FrameLoop:
         self.live = live
         self.say = say
         self.n_known = n_known
-        self.timer = Timer()
+        self.timer = Timer()  # wall time per stage
+        self.cpu = Timer()  # CPU time per stage, of the thread that ran it
         self.frame_latency = Durations()
         self.keyframes = KeyframeSelector(conf.keyframes)
-        lookahead = not live  # a replay knows the range/compass sample just after a frame; live waits for none
+        # a replay as fast as possible knows the range/compass sample just after a frame; live sensors and a
+        # replay paced like them wait for none (waiting would hold the frame, and those behind it, in pending)
+        lookahead = not (live or conf.realtime)
         self.range = Nearest(has_range, lookahead)
         self.heading = Nearest(has_heading, lookahead)
         self.state = LoopState(next_progress_s=conf.progress_every_s)
@@ -220,7 +223,7 @@ class FrameLoop:
                 time.sleep(lag)
             elif lag < -0.1:
                 st.late_frames += 1
-        arrive = time.perf_counter()
+        arrive, cpu0 = time.perf_counter(), time.thread_time()
         if s.error is not None:
             st.n_bad += 1
             if len(st.bad_frames) < 5:
@@ -231,7 +234,9 @@ class FrameLoop:
                 st.period_ns = int(np.median(np.asarray(st.intervals)))
         st.t_last_frame = now
         T_odom_body, vio_status = self.odometry.frame(i, now, s.image)
-        self.timer.add("vio", time.perf_counter() - arrive)
+        self._time("vio", time.thread_time() - cpu0, time.perf_counter() - arrive)
+        for name, (cpu, wall) in getattr(self.odometry, "stages", {}).items():
+            self._time(f"vio.{name}", cpu, wall)
         self.odometry_log.add(now, T_odom_body, vio_status)
         p_odom = T_odom_body[:3, 3].copy()
         is_kf = self.worker is not None and vio_status is not VioStatus.INITIALISING and self.keyframes(now, p_odom)
@@ -255,6 +260,7 @@ class FrameLoop:
         accepted registration's heading handed to the fusion for the next queries."""
         st, fusion = self.state, self.state.fusion
         assert fusion is not None
+        c0, w0 = time.thread_time(), time.perf_counter()
         for d in done:
             if d.result is None:
                 if d.error and len(st.vpr_errors) < 5:
@@ -276,6 +282,10 @@ class FrameLoop:
                 if y is not None:
                     fusion.on_registration_heading(y)
             self.timer.add("vpr_latency", d.latency_s)
+            for name, (cpu, wall) in r.stages.items():
+                self._time(f"vpr.{name}", cpu, wall)
+        if done:
+            self._time("fusion.retrievals", time.thread_time() - c0, time.perf_counter() - w0)
 
     def on_camera_gap(self, now_ns: int) -> None:
         """Rows at camera rate while no frame comes (the IMU still does): the odometry's IMU prediction
@@ -317,16 +327,28 @@ class FrameLoop:
         if conf.baseline is Baseline.VIO_IP:
             self._vio_ip_after_reset(f, fusion)
         self._remember(f.t_ns, f.p_odom)
+        waited = 0.0
         if self.worker is not None:
             if f.keyframe:
-                self.worker.submit(self._job(f, fusion))
+                job = self._job(f, fusion)
+                t_submit = time.perf_counter()
+                self.worker.submit(job)
+                # a replay as fast as possible waits here for room in the VPR queue (so that every keyframe
+                # is queried); live and paced runs never do: that wait is the replay's, not the frame's
+                waited = time.perf_counter() - t_submit if self.worker.blocking else 0.0
+                if waited > 0.0:
+                    self.timer.add("replay_wait", waited)
             self.on_query_results(self.worker.poll())
-        tc = time.perf_counter()
+        tc, cc = time.perf_counter(), time.thread_time()
         # the VIO's status and pose covariance tell the fusion when the odometry runs without vision
         self._emit(fusion.on_vio(f.t_ns, f.p_odom, f.status, f.cov_odom), f.T_odom_body)
         td = time.perf_counter()
-        self.timer.add("fusion+write", td - tc)
-        self.frame_latency.add(td - f.arrive)
+        self._time("fusion+write", time.thread_time() - cc, td - tc)
+        self.frame_latency.add(td - f.arrive - waited)
+
+    def _time(self, stage: str, cpu_s: float, wall_s: float) -> None:
+        self.cpu.add(stage, cpu_s)
+        self.timer.add(stage, wall_s)
 
     def _vio_ip_after_reset(self, f: Pending, fusion: Fusion) -> None:
         """VIO+IP restarts with the VIO: re-anchored on the true pose of the first frame the restarted VIO tracks

@@ -101,6 +101,11 @@ class VioOdometry:
         self._predictor.reset()
         return est.T_odom_body, est.status
 
+    @property
+    def stages(self) -> dict[str, tuple[float, float]]:
+        """The last frame's ``(cpu_s, wall_s)`` per VIO stage (front end; back end on keyframes)."""
+        return self.vio.clock.stages
+
     def predict(self, t_ns: int) -> PosePrediction | None:
         """The pose at ``t_ns`` from the IMU alone (no frame since the last one): :mod:`runtime.vio.predict`."""
         return self._predictor.predict(t_ns)

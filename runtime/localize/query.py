@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -20,6 +20,7 @@ from runtime.frames import rot_z
 from runtime.localize.conf import PipelineConf, RunConf, VprRunConf
 from runtime.localize.fusion import Baseline, Fusion, HeadingSource
 from runtime.pack.format import TILE_IMAGES
+from runtime.timing import StageClock
 from runtime.types import F64, FixStatus
 
 if TYPE_CHECKING:
@@ -72,6 +73,8 @@ class QueryResult:
     agl_m: float | None = None
     region: dict[str, Any] | None = None  # SearchOutcome.record(): how the region search answered
     registration: RegistrationOutcome | None = None  # None: not attempted
+    # (cpu_s, wall_s) per stage of the query (runtime.timing.StageClock): what the profile of a run sums
+    stages: dict[str, tuple[float, float]] = field(default_factory=dict)
 
     @property
     def registered(self) -> tuple[F64, F64] | None:
@@ -146,7 +149,9 @@ def make_query(pack: Any, flight: Any, conf: PipelineConf | RunConf) -> Callable
     The keyframe is orthorectified to a north-up view at the pack's ground resolution, centred on the point
     below the camera (so a matching tile's centre is the drone's position), with the VIO attitude (tilt)
     and the heading from, in order: the job's (the fusion's :meth:`Fusion.query_heading`), the compass, or
-    a search over ``n_rotations`` headings keeping the one whose best match scores highest. With a known
+    a search: the whole-map screen's (:meth:`runtime.vpr.verify.Verifier.heading_search`, verified like a
+    known heading), else, on a map too large to screen at once, VLAD over ``n_rotations`` headings keeping
+    the one whose best match scores highest. With a known
     heading the VLAD shortlist is re-ranked by spatial verification (``conf.vpr.verify``,
     :mod:`runtime.vpr.verify`) before the best ``top_k`` go on. With a fused
     prior in the job (after a trusted alignment) the tiles near it are searched first (``conf.region``,
@@ -172,27 +177,45 @@ def make_query(pack: Any, flight: Any, conf: PipelineConf | RunConf) -> Callable
     n_rot = max(1, int(retriever.conf.query.n_rotations))
     convergence = pack_convergence(pack)
 
+    searches = retriever.verifier.searches_heading
+
     def query(job: QueryJob) -> QueryResult:
-        yaws, source = _headings(job, convergence, n_rot)
-        views = _views(retriever, job, yaws, flight.camera)
-        desc = retriever.describe(list(views))
+        clock = StageClock()
+        yaws, source = _headings(job, convergence, n_rot, searches)
+        if source is HeadingSource.SEARCH and searches:
+            # the whole-map screen finds the heading: one view, turned (cheap), instead of a ViT pass per heading
+            with clock("heading_search"):
+                turn = retriever.verifier.heading_search(_views(retriever, job, [0.0], flight.camera)[0])
+            if turn is not None:  # turned clockwise by angle_deg: a heading that much larger, a smaller yaw
+                yaws = [-math.radians(turn.angle_deg)]
+        with clock("prepare"):
+            views = _views(retriever, job, yaws, flight.camera)
+        desc = retriever.describe(list(views), clock)
         known = len(views) == 1  # a heading was given (not a heading search): the shortlist is verified
         # the whole map unless the prior's region answers
-        found: RegionResult = region.search(desc, retriever.shortlist(conf.top_k, known), job.prior)
+        with clock("search"):
+            found: RegionResult = region.search(desc, retriever.shortlist(conf.top_k, known), job.prior)
         best, tid, sc = found.row, found.ids, found.scores.astype(float)
         if known:
-            tid, sc, _ = retriever.verified(views[best], tid, sc, conf.top_k)
+            tid, sc, _ = retriever.verified(views[best], tid, sc, conf.top_k, clock)
         en = np.stack([pack.tiles.easting[tid], pack.tiles.northing[tid]], axis=1).astype(float)
-        reg = _register(pack, views[best], tid, en, sc, conf) if use_reg and job.agl_m else None
-        return QueryResult(tid, sc, en, source, yaws[best], job.agl_m, found.record(), reg)
+        reg = None
+        if use_reg and job.agl_m:
+            with clock("register"):
+                reg = _register(pack, views[best], tid, en, sc, conf)
+        return QueryResult(tid, sc, en, source, yaws[best], job.agl_m, found.record(), reg, clock.stages)
 
     return query
 
 
-def _headings(job: QueryJob, convergence: float, n_rot: int) -> tuple[list[float], HeadingSource]:
+def _headings(job: QueryJob, convergence: float, n_rot: int, searches: bool = False
+              ) -> tuple[list[float], HeadingSource]:
+    """The yaws to orthorectify the keyframe with and where they came from. A compass probe (the compass has
+    stopped registering) becomes a heading search where the whole-map screen can search (``searches``): it
+    tries every heading, a probe one offset."""
     if job.yaw_map_body is not None:
         return [job.yaw_map_body], job.heading_source
-    if job.compass_deg is not None:
+    if job.compass_deg is not None and not (job.compass_offset_deg and searches):
         source = HeadingSource.COMPASS_PROBE if job.compass_offset_deg else HeadingSource.COMPASS
         return [math.pi / 2 - math.radians(job.compass_deg + job.compass_offset_deg) + convergence], source
     return [2 * math.pi * i / n_rot for i in range(n_rot)], HeadingSource.SEARCH

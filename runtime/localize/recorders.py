@@ -265,6 +265,9 @@ def finish_report(doc: dict[str, Any], loop: FrameLoop, inputs: Any, spec: Any,
         timings["frame_latency"] = loop.frame_latency.summary()
     if worker is not None:
         timings["vpr_query"] = worker.stats.busy_s.summary()
+    cpu_timings = loop.cpu.summary()
+    if worker is not None:
+        cpu_timings["vpr_query"] = worker.stats.busy_cpu_s.summary()
     doc.update(
         complete=True,
         interrupted=st.interrupted,
@@ -272,7 +275,8 @@ def finish_report(doc: dict[str, Any], loop: FrameLoop, inputs: Any, spec: Any,
         flight_duration_s=duration,
         real_time_factor=duration / wall if wall > 0 else None,
         first_fix_s=(st.fusion.first_fix_ns - st.t0) * 1e-9 if st.fusion.first_fix_ns is not None else None,
-        timings=timings,
+        timings=timings,  # wall time per stage; cpu_timings: the CPU time of the thread that ran it
+        cpu_timings=cpu_timings,
         counts={
             "frames": c.frames - c.gap_rows, "retrievals": c.retrievals, "filtered_out": c.filtered_out,
             "alignments": c.alignments, "trusted_alignments": c.trusted_alignments, "reanchors": c.reanchors,

@@ -32,7 +32,6 @@ from typing import Any
 import cv2
 import numpy as np
 from numpy.typing import NDArray
-from scipy.stats import chi2
 
 from runtime.vpr.mosaic import Reference, downsample_reference
 from runtime.vpr.mosaic import reference_from_tiles as reference_from_tiles  # re-exported: the registration API
@@ -388,6 +387,8 @@ def register(
         S = np.asarray(prior_cov, float)[:2, :2] + cov[:2, :2]
         d2 = float(nu @ np.linalg.solve(S, nu))
         res.details["nis"] = d2
+        from scipy.stats import chi2  # lazily: scipy.stats is most of a short command's start-up
+
         if d2 > chi2.ppf(conf.gate_chi2_p, 2):
             return _replace_reject(res, Reject.GATE)
     return res

@@ -78,6 +78,7 @@ class WorkerStats:
     restarts: int = 0  # worker threads replaced after dying or stalling
     latency_s: Durations = field(default_factory=Durations)  # submit -> result ready (wall clock)
     busy_s: Durations = field(default_factory=Durations)  # query compute time
+    busy_cpu_s: Durations = field(default_factory=Durations)  # ... in CPU time of the thread that ran it
 
 
 @dataclass(frozen=True)
@@ -139,6 +140,11 @@ class QueryWorker(Generic[K, R]):
             return self._cur
 
     @property
+    def blocking(self) -> bool:
+        """``submit`` waits for room in the queue (a replay as fast as possible) instead of dropping."""
+        return self._blocking and not self._sync
+
+    @property
     def restarts(self) -> int:
         return self.stats.restarts
 
@@ -195,15 +201,16 @@ class QueryWorker(Generic[K, R]):
 
     # --- the thread ------------------------------------------------------------------------------------------
     def _call(self, item: K, t0: float) -> Done[K, R]:
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.thread_time()
         try:
             res: R | None = self._fn(item)
             err = None
         except (Exception, SystemExit) as exc:  # a failing query (even SystemExit) must not kill the worker
             res, err = None, f"{type(exc).__name__}: {exc}"
-        t2 = time.perf_counter()
+        t2, c2 = time.perf_counter(), time.thread_time()
         with self._lock:
             self.stats.busy_s.add(t2 - t1)
+            self.stats.busy_cpu_s.add(c2 - c1)
             self.stats.latency_s.add(t2 - t0)
             if err is None:
                 self.stats.done += 1

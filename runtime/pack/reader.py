@@ -576,18 +576,34 @@ class MapPack:
         return np.asarray(self.array(fmt.TILE_IMAGES)[tid])
 
     def tile_images(self, tile_ids: Any) -> NDArray[np.uint8]:
-        ids = np.asarray(tile_ids, dtype=np.int64)
-        self.verify_array(fmt.TILE_IMAGES)
-        arr = self.array(fmt.TILE_IMAGES)
-        return (
-            np.stack([np.asarray(arr[int(i)]) for i in ids])
-            if len(ids)
-            else np.zeros((0, self.tile_px, self.tile_px, 3), np.uint8)
-        )
+        """The full-size images of ``tile_ids`` (N, px, px, 3), in that order."""
+        return self._rows(fmt.TILE_IMAGES, tile_ids)
+
+    def tile_thumbs(self, tile_ids: Any) -> NDArray[np.uint8]:
+        """The thumbnails of ``tile_ids`` (N, t, t, 3), in that order (area-averaged from the tile; a few
+        times cheaper to read than the images, for work at or below their size)."""
+        return self._rows(fmt.TILE_THUMBS, tile_ids)
 
     def tile_thumb(self, tile_id: int) -> NDArray[np.uint8]:
-        self.verify_array(fmt.TILE_THUMBS)
-        return np.asarray(self.array(fmt.TILE_THUMBS)[int(tile_id)])
+        return self.tile_thumbs([tile_id])[0]
+
+    def _rows(self, name: str, rows: Any) -> NDArray[np.uint8]:
+        """Rows of a per-tile array in the order given, each chunk decoded once: consecutive chunks are read
+        as one slice (zarr decodes a slice's chunks concurrently; one row at a time would decode a chunk of
+        many thumbnails once per row)."""
+        ids = np.asarray(rows, dtype=np.int64).reshape(-1)
+        self.verify_array(name)
+        arr = self.array(name)
+        out = np.zeros((len(ids), *arr.shape[1:]), np.dtype(arr.dtype))
+        if not len(ids):
+            return out
+        c = max(1, int(arr.chunks[0]))
+        ks = np.unique(ids // c)
+        for run in np.split(ks, np.flatnonzero(np.diff(ks) > 1) + 1):
+            lo, hi = int(run[0]) * c, min((int(run[-1]) + 1) * c, int(arr.shape[0]))
+            inside = (ids >= lo) & (ids < hi)
+            out[inside] = np.asarray(arr[lo:hi])[ids[inside] - lo]
+        return out
 
     def nearest_tiles(self, easting: float, northing: float, k: int = 1) -> NDArray[np.int64]:
         """Ids of the ``k`` tiles whose centres are nearest (easting, northing), nearest first."""

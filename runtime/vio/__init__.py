@@ -24,7 +24,18 @@ Use::
 The odometry frame is gravity-aligned (z up), its yaw and origin are those of the body at initialisation.
 """
 
+from typing import Any
+
 from runtime.vio.conf import PRESETS, RansacModel, Smoother, VioConf, make_conf
-from runtime.vio.pipeline import VioEstimator, run, run_on_flight
+
+
+def __getattr__(name: str) -> Any:
+    # the estimator (and GTSAM) loads on first use: reading a flight's settings needs only the configuration
+    if name in ("VioEstimator", "run", "run_on_flight"):
+        from runtime.vio import pipeline
+
+        return getattr(pipeline, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 __all__ = ["PRESETS", "RansacModel", "Smoother", "VioConf", "VioEstimator", "make_conf", "run", "run_on_flight"]

@@ -34,6 +34,7 @@ from numpy.typing import NDArray
 
 from runtime.camera import PinholeRadTan
 from runtime.frames import make_T
+from runtime.timing import StageClock
 from runtime.types import Keyframe, VioEstimate, VioStatus
 from runtime.vio.backend import Backend, BackendError, InconsistentStateError, KfState
 from runtime.vio.conf import VioConf
@@ -70,6 +71,8 @@ class VioEstimator:
         self.backend = Backend(camera, self.conf, self.pim_params)
         self.R_body_cam = camera.T_body_cam_matrix[:3, :3]
         self.stats = VioStats()
+        # this frame's time per stage: front end (tracking), back end (smoother, keyframes only)
+        self.clock = StageClock()
         self._range: tuple[int, float] | None = None
         self._baro: tuple[int, float] | None = None
         self._baro0: float | None = None
@@ -164,6 +167,7 @@ class VioEstimator:
         if self._last_frame_t is not None and t_ns <= self._last_frame_t:
             return self._hold(t_ns, "duplicate or out-of-order frame timestamp")
         self.stats.frames += 1
+        self.clock.clear()
         try:
             return self._process(t_ns, image)
         except BackendError as exc:
@@ -235,7 +239,8 @@ class VioEstimator:
         R_cur_prev = self._cam_rotation(t_prev, t_ns) if t_prev is not None else None
         if self.backend.started and gap > c.imu.max_gap_s:
             raise BackendError(f"IMU gap of {gap:.2f} s")
-        tracks = self.frontend.process(t_ns, image, R_cur_prev)
+        with self.clock("frontend"):
+            tracks = self.frontend.process(t_ns, image, R_cur_prev)
         self._last_frame_t = t_ns
         if not self.backend.started:
             self._shock(t_prev, t_ns)
@@ -268,7 +273,8 @@ class VioEstimator:
             rng = self._recent(self._range, t_ns)
             baro = self._recent(self._baro, t_ns)
             baro_z = baro - self._baro0 if baro is not None and self._baro0 is not None else None
-            kf = self.backend.add_keyframe(t_ns, self._pim, tracks if vision_ok else None, rng, baro_z)
+            with self.clock("backend"):
+                kf = self.backend.add_keyframe(t_ns, self._pim, tracks if vision_ok else None, rng, baro_z)
             self._last_kf = kf
             self._last_kf_image = image
             self.stats.keyframes += 1

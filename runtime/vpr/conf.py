@@ -44,8 +44,8 @@ from typing import Any
 
 from runtime.config import from_dict, to_dict
 from runtime.errors import ConfigError
+from runtime.features.base import Facet
 from runtime.features.extractor import Backend, ExtractorConf, Precision
-from runtime.features.vit import Facet
 from runtime.vpr.index import IndexConf, IndexKind
 from runtime.vpr.pca import PcaConf
 from runtime.vpr.vlad import VladConf

@@ -178,6 +178,9 @@ def answer(
         "rescaled": res.view.m_per_px is not None,
         "valid_fraction": round(res.view.valid_fraction, 4),
         "verified": v is not None,
+        "heading_search": None if res.heading_found is None else {
+            "heading_deg": res.heading_deg, "score": round(res.heading_found.score, 4),
+            "runner_up": round(res.heading_found.runner_up, 4)},
         "seconds": {k2: round(val, 4) for k2, val in res.seconds.items()},
         "results": results,
     }

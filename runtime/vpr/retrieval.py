@@ -17,7 +17,6 @@ Pack contents written by ``mapbuild vocab`` / ``mapbuild describe`` (stage confi
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -29,11 +28,12 @@ from numpy.typing import NDArray
 from runtime.camera import PinholeRadTan
 from runtime.errors import PackIncompleteError, PackIntegrityError
 from runtime.features.extractor import Extractor, ExtractorConf, Precision, check_identity, make_extractor
+from runtime.timing import StageClock
 from runtime.vpr import index as vindex
 from runtime.vpr.conf import VprConf, conf_from_dict
 from runtime.vpr.pca import Pca
 from runtime.vpr.prepare import PreparedView, ViewCentre, prepare_view
-from runtime.vpr.verify import Verified, Verifier, VerifyConf, rerank
+from runtime.vpr.verify import HeadingFound, Verified, Verifier, VerifyConf, rerank
 from runtime.vpr.vlad import vlad
 
 F32 = NDArray[np.float32]
@@ -76,15 +76,20 @@ def describe(
     pca: Pca | None,
     images: list[NDArray[np.uint8]],
     valids: list[NDArray[np.bool_] | None] | None = None,
+    clock: StageClock | None = None,
 ) -> F32:
-    """(B, d) global descriptors (VLAD, then PCA when the pack has one) of a batch of views."""
-    feats = extractor.extract_batch(images)
-    out = []
-    for i, f in enumerate(feats):
-        keep = feature_keep_mask(extractor, valids[i], conf.query.min_valid_patch) if valids else None
-        out.append(vlad(f if keep is None else f[keep], centres, conf.vlad))
-    d = np.stack(out)
-    return pca.apply(d) if pca is not None else d
+    """(B, d) global descriptors (VLAD, then PCA when the pack has one) of a batch of views; ``clock`` times
+    the stages ``extract`` (the backbone) and ``vlad``."""
+    clock = clock if clock is not None else StageClock()
+    with clock("extract"):
+        feats = extractor.extract_batch(images)
+    with clock("vlad"):
+        out = []
+        for i, f in enumerate(feats):
+            keep = feature_keep_mask(extractor, valids[i], conf.query.min_valid_patch) if valids else None
+            out.append(vlad(f if keep is None else f[keep], centres, conf.vlad))
+        d = np.stack(out)
+        return pca.apply(d) if pca is not None else d
 
 
 @dataclass(frozen=True)
@@ -99,6 +104,7 @@ class QueryResult:
     # spatial verification (runtime.vpr.verify), None when it did not run: per returned tile, its cell's
     # correlation score and the view's nadir position at the correlation peak
     verified: Verified | None = None
+    heading_found: HeadingFound | None = None  # the whole-map screen's heading search, when it chose the heading
 
 
 class Retriever:
@@ -194,11 +200,11 @@ class Retriever:
         kwargs.setdefault("m_per_px", self.m_per_px)
         return prepare_view(image, **kwargs)
 
-    def describe(self, views: list[PreparedView | NDArray[np.uint8]]) -> F32:
+    def describe(self, views: list[PreparedView | NDArray[np.uint8]], clock: StageClock | None = None) -> F32:
         imgs = [v.image if isinstance(v, PreparedView) else v for v in views]
         # Plain arrays (e.g. tile crops) get the same rule as the pack's tiles: exact black is no-data fill.
         valids = [v.valid if isinstance(v, PreparedView) else nonblack(v) for v in views]
-        return describe(self.extractor, self.centres, self.conf, self.pca, imgs, valids)
+        return describe(self.extractor, self.centres, self.conf, self.pca, imgs, valids, clock)
 
     def search(self, desc: F32, k: int) -> tuple[NDArray[np.int64], F32]:
         ids, scores = vindex.search(self.index, desc, k)
@@ -222,36 +228,40 @@ class Retriever:
         centre: ViewCentre = ViewCentre.NADIR,
     ) -> QueryResult:
         """Prepare (north-up, rescaled when ``camera`` and ``agl_m`` are known), describe, search. With no
-        heading (and no ``R_world_cam``) ``conf.query.n_rotations`` headings are tried and the one whose
-        best match scores highest is kept. With a known heading the VLAD top ``verify.top_k`` (at least
-        ``k``) are re-ranked by spatial verification (:mod:`runtime.vpr.verify`) before the best ``k`` are
-        returned."""
-        t0 = time.perf_counter()
+        heading (and no ``R_world_cam``) the whole-map screen's heading search picks one
+        (:meth:`Verifier.heading_search`), or, on a map too large to screen at once,
+        ``conf.query.n_rotations`` headings are tried and the one whose best VLAD match scores highest is
+        kept. With a known (or screened) heading the VLAD top ``verify.top_k`` (at least ``k``) are
+        re-ranked by spatial verification (:mod:`runtime.vpr.verify`) before the best ``k`` are returned."""
+        clock = StageClock()
         known = heading_deg is not None or R_world_cam is not None
+        found = None
+        if not known and self.verifier.searches_heading:
+            with clock("heading_search"):
+                found = self.verifier.heading_search(
+                    self.prepare(image, camera=camera, heading_deg=0.0, agl_m=agl_m, centre=centre))
+            if found is not None:
+                heading_deg, known = found.angle_deg, True
         if known:
             headings: list[float | None] = [heading_deg]
         else:
             n = max(1, self.conf.query.n_rotations)
             headings = [360.0 * i / n for i in range(n)]
-        views = [
-            self.prepare(image, camera=camera, heading_deg=h, agl_m=agl_m, R_world_cam=R_world_cam, centre=centre)
-            for h in headings
-        ]
-        t1 = time.perf_counter()
-        desc = self.describe(list(views))
-        t2 = time.perf_counter()
-        ids, scores = self.search(desc, self.shortlist(k, known))
-        t3 = time.perf_counter()
+        with clock("prepare"):
+            views = [self.prepare(image, camera=camera, heading_deg=h, agl_m=agl_m, R_world_cam=R_world_cam,
+                                  centre=centre) for h in headings]
+        desc = self.describe(list(views), clock)
+        with clock("search"):
+            ids, scores = self.search(desc, self.shortlist(k, known))
         best = int(np.argmax(scores[:, 0]))
         keep = ids[best] >= 0
         tid, sc = ids[best][keep], scores[best][keep]
-        tid, sc, checked = self.verified(views[best], tid, sc, k) if known else (tid[:k], sc[:k], None)
-        t4 = time.perf_counter()
+        tid, sc, checked = self.verified(views[best], tid, sc, k, clock) if known else (tid[:k], sc[:k], None)
         t = self.pack.tiles
         en = np.stack([t.easting[tid], t.northing[tid]], axis=1).astype(float)
         ll = np.stack([t.lon[tid], t.lat[tid]], axis=1).astype(float)
-        secs = {"prepare": t1 - t0, "describe": t2 - t1, "search": t3 - t2, "verify": t4 - t3}
-        return QueryResult(tid, sc, en, ll, views[best].heading_deg, views[best], secs, checked)
+        secs = {name: wall for name, (_, wall) in clock.stages.items()}  # wall seconds per stage
+        return QueryResult(tid, sc, en, ll, views[best].heading_deg, views[best], secs, checked, found)
 
 
     def shortlist(self, k: int, heading_known: bool) -> int:
@@ -264,14 +274,18 @@ class Retriever:
         return max(k, int(self.index.ntotal)) if v.screens_whole_map else max(k, v.conf.top_k, v.conf.coarse_k)
 
     def verified(
-        self, view: PreparedView, tile_ids: NDArray[np.int64], scores: Any, k: int
+        self, view: PreparedView, tile_ids: NDArray[np.int64], scores: Any, k: int,
+        clock: StageClock | None = None,
     ) -> tuple[NDArray[np.int64], Any, Verified | None]:
         """The best ``k`` of a VLAD shortlist (ids and their VLAD scores, best first), re-ranked by spatial
         verification of ``view`` (:mod:`runtime.vpr.verify`) with its result in the same order; the VLAD
-        order and None when verification does not run."""
-        keep = self.verifier.screen(view, tile_ids, np.asarray(scores, float))
+        order and None when verification does not run. ``clock`` times the stages ``screen`` and ``verify``."""
+        clock = clock if clock is not None else StageClock()
+        with clock("screen"):
+            keep = self.verifier.screen(view, tile_ids, np.asarray(scores, float))
         tile_ids, scores = tile_ids[keep], scores[keep]
-        checked = self.verifier.verify(view, tile_ids)
+        with clock("verify"):
+            checked = self.verifier.verify(view, tile_ids)
         if checked is None:
             return tile_ids[:k], scores[:k], None
         order = rerank(np.asarray(scores, float), checked.scores, self.verifier.conf.vlad_weight)[:k]

@@ -42,7 +42,9 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from runtime.vpr.mosaic import Reference, data_mask, reference_from_tiles
+from runtime.pack.format import TILE_IMAGES, TILE_THUMBS
+from runtime.vpr.mosaic import Reference, reference_from_tiles
+from runtime.vpr.overview import overview_at, shrunk_tile, stored_overview
 from runtime.vpr.prepare import PreparedView
 
 F32 = NDArray[np.float32]
@@ -86,6 +88,13 @@ class VerifyConf:
     # views, R@1 at a heading error of 0 / 5 / 10 deg: one angle 0.86 / 0.86 / 0.65, these three
     # 0.85 / 0.87 / 0.82 (VLAD alone 0.50 / 0.46 / 0.43); a compass errs by that much near motors
     angles_deg: tuple[float, ...] = (-8.0, 0.0, 8.0)
+    # with no heading given, the screen's correlation over the whole map is tried at headings this far apart
+    # and the best peak's heading is verified as if it had been given (0: the VLAD search over
+    # ``n_rotations`` headings instead). Measured on the Autzen dusk flight's first 14 keyframes (a town,
+    # rendered elsewhere): the best of 24 headings was within one step of the compass, and its peak within
+    # 30 m of the truth, for 12, with peaks of 0.42-0.87 against 0.28-0.52 elsewhere; VLAD over 4 headings
+    # put none of the first 10 within 100 m. On NAIP farmland across years single frames fail either way.
+    heading_search_deg: float = 15.0
     cache_tiles: int = 1024  # decoded tile images kept between queries (consecutive keyframes overlap)
 
     @property
@@ -99,6 +108,17 @@ class Verified:
 
     scores: F64  # (k,) normalised correlation in [-1, 1]; -1 where nothing could be compared
     en_map: F64  # (k, 2) the view's nadir point at the cell's correlation peak (pack CRS)
+
+
+@dataclass(frozen=True)
+class HeadingFound:
+    """The heading search's answer: turn the view by ``angle_deg`` (clockwise, as if its heading were that
+    much larger); ``score`` is that heading's best correlation anywhere on the map, ``runner_up`` the best
+    of the headings more than one step away."""
+
+    angle_deg: float
+    score: float
+    runner_up: float
 
 
 @dataclass(frozen=True)
@@ -214,6 +234,9 @@ def check_conf(conf: VerifyConf, where: str = "verify") -> None:
     for name, least in (("top_k", 1), ("coarse_k", 0), ("max_view_px", 8), ("coarse_view_px", 8)):
         if getattr(conf, name) < least:
             raise ConfigError(f"{where}.{name}", f"too small: {getattr(conf, name)} (at least {least})")
+    if not (math.isfinite(conf.heading_search_deg) and 0 <= conf.heading_search_deg <= 90):
+        raise ConfigError(f"{where}.heading_search_deg", f"must be between 0 and 90, got {conf.heading_search_deg}",
+                          hint="0 searches the heading with VLAD over n_rotations headings instead")
     if not conf.angles_deg or not all(math.isfinite(a) for a in conf.angles_deg):
         raise ConfigError(f"{where}.angles_deg", f"needs at least one finite angle, got {list(conf.angles_deg)}",
                           hint="[0.0] verifies at the given heading only")
@@ -236,7 +259,6 @@ class Verifier:
     with ``mapbuild export --onboard`` has none, and :attr:`available` is False)."""
 
     def __init__(self, pack: Any, conf: VerifyConf) -> None:
-        from runtime.pack.format import TILE_IMAGES
 
         check_conf(conf)
         self.pack = pack
@@ -244,6 +266,8 @@ class Verifier:
         self.available = conf.method is not Verification.NONE and bool(pack.has_array(TILE_IMAGES))
         self._tiles: OrderedDict[tuple[int, int], U8] = OrderedDict()
         self._maps: dict[tuple[int, float, int], _MapSpectrum] = {}
+        self._overview: Reference | None = None  # the pack's stored overview (None: it has none)
+        self._overview_read = False
 
     @property
     def screens_whole_map(self) -> bool:
@@ -266,8 +290,11 @@ class Verifier:
         en = np.full((len(tile_ids), 2), np.nan)
         h, w = work.shape
         pad = np.array([w, h], float)
-        for i, tid in enumerate(np.asarray(tile_ids, np.int64)):
-            ref = self._reference(int(tid), float(grid.stride_m) / 2 + work.reach_m, work.tile_px)
+        half_m = float(grid.stride_m) / 2 + work.reach_m
+        near = [self._near(int(tid), half_m) for tid in np.asarray(tile_ids, np.int64)]
+        self._prefetch({i for ids in near for i in ids}, work.tile_px)
+        for i, ids in enumerate(near):
+            ref = self._reference(ids, work.tile_px)
             rfield = _padded(orientation_field(ref.image, ref.valid, work.blur_px)[0], h, w)
             cell = ref.en_to_px(ref.anchor_en)[0] + pad
             s, px = max((cell_correlation(vf, vm, rfield, work.nadir, cell, work.half_px) for vf, vm in work.fields),
@@ -294,9 +321,33 @@ class Verifier:
             scores = self._scores(work, tile_ids[:n]).scores
         return rerank(np.asarray(vlad, float)[:n], scores, self.conf.coarse_vlad_weight)[:k]
 
-    def _work(self, view: PreparedView, coarse: bool) -> _Work | None:
-        """The view at a working size (the screen's or the full one) with its fields at every angle tried;
-        None when it has too little valid ground or verification is not available."""
+    @property
+    def searches_heading(self) -> bool:
+        """Whether :meth:`heading_search` can answer (a whole-map screen and a search step)."""
+        return self.screens_whole_map and self.conf.heading_search_deg > 0
+
+    def heading_search(self, view: PreparedView) -> HeadingFound | None:
+        """The heading at which ``view`` (prepared at any heading) best matches anywhere on the map: the
+        screen's correlation over the whole map at every ``heading_search_deg`` step; None when the map cannot
+        be screened at once or the view has too little valid ground."""
+        if not self.searches_heading:
+            return None
+        step = float(self.conf.heading_search_deg)
+        angles = tuple(float(a) for a in np.arange(0.0, 360.0, step))
+        work = self._work(view, coarse=True, angles=angles)
+        if work is None:
+            return None
+        h, w = work.shape
+        spec = self._map_spectrum(work.tile_px, work.blur_px, max(h, w))
+        peaks = np.array([float(spec.ncc(vf, vm).max()) for vf, vm in work.fields])
+        best = int(np.argmax(peaks))
+        apart = np.abs((np.asarray(angles) - angles[best] + 180.0) % 360.0 - 180.0) > 1.5 * step
+        return HeadingFound(angles[best], float(peaks[best]), float(peaks[apart].max()) if apart.any() else -1.0)
+
+    def _work(self, view: PreparedView, coarse: bool, angles: tuple[float, ...] | None = None) -> _Work | None:
+        """The view at a working size (the screen's or the full one) with its fields at every angle tried
+        (``angles``, default the configured ones); None when it has too little valid ground or verification
+        is not available."""
         c = self.conf
         if not self.available or view.valid_fraction < c.min_valid:
             return None
@@ -311,7 +362,7 @@ class Verifier:
         h, w = vvalid.shape
         off = np.asarray(view.centre_offset_en_m, float)
         nadir = np.array([(w - 1) / 2 - off[0] / work_mpp, (h - 1) / 2 + off[1] / work_mpp])
-        fields = [orientation_field(*_turned(vimg, vvalid, nadir, a), blur) for a in c.angles_deg]
+        fields = [orientation_field(*_turned(vimg, vvalid, nadir, a), blur) for a in (angles or c.angles_deg)]
         if fields[0][1].sum() < 16:
             return None
         # the map a placement can see: the cell, widened by the view's reach from its nadir point
@@ -347,54 +398,60 @@ class Verifier:
         return out
 
     def _map_spectrum(self, tile_px: int, blur_px: float, pad: int) -> _MapSpectrum:
-        """The whole map mosaicked at ``tile_px`` per tile, its orientation field padded by ``pad`` and that
-        field's spectra, built once per working size (one or two per flight: altitudes change slowly)."""
+        """The whole map at ``tile_px`` per tile footprint (the pack's stored overview, downsampled:
+        :mod:`runtime.vpr.overview`), its orientation field padded by ``pad`` and that field's spectra, built
+        once per working size (one or two per flight: altitudes change slowly)."""
         key = (tile_px, blur_px, pad)
         if key not in self._maps:
-            t = self.pack.tiles
-            ids = list(range(len(t.easting)))
-            imgs = [_shrunk(im, tile_px) for i0 in range(0, len(ids), 64)
-                    for im in self.pack.tile_images(ids[i0: i0 + 64])]
-            ref = reference_from_tiles(imgs, np.c_[t.easting, t.northing], float(self.pack.grid.footprint_m) / tile_px,
-                                       snap=True)
+            if not self._overview_read:
+                self._overview, self._overview_read = stored_overview(self.pack), True
+            ref = overview_at(self.pack, float(self.pack.grid.footprint_m) / tile_px, self._overview)
             field = _padded(orientation_field(ref.image, ref.valid, blur_px)[0], pad, pad)
             while len(self._maps) >= 2:
                 self._maps.pop(next(iter(self._maps)))
             self._maps[key] = _MapSpectrum(ref, field, pad)
         return self._maps[key]
 
-    def _reference(self, tile_id: int, half_m: float, tile_px: int) -> Reference:
-        """The tile and every tile overlapping the square ``half_m`` around its centre, each at ``tile_px``
-        pixels, mosaicked north-up; its anchor is the tile's centre."""
+    def _near(self, tile_id: int, half_m: float) -> list[int]:
+        """The tile, then every other tile overlapping the square ``half_m`` around its centre."""
         t = self.pack.tiles
         e, n = float(t.easting[tile_id]), float(t.northing[tile_id])
         b = t.bounds  # min_e, min_n, max_e, max_n
         near = np.flatnonzero((b[:, 2] > e - half_m) & (b[:, 0] < e + half_m)
                               & (b[:, 3] > n - half_m) & (b[:, 1] < n + half_m))
-        ids = [tile_id] + [int(i) for i in near if int(i) != tile_id]
+        return [tile_id] + [int(i) for i in near if int(i) != tile_id]
+
+    def _reference(self, ids: list[int], tile_px: int) -> Reference:
+        """Tiles ``ids`` at ``tile_px`` pixels mosaicked north-up; its anchor is the first one's centre."""
+        t = self.pack.tiles
         return reference_from_tiles([self._tile(i, tile_px) for i in ids],
                                     np.stack([t.easting[ids], t.northing[ids]], axis=1),
                                     float(self.pack.grid.footprint_m) / tile_px, snap=True)
 
+    def _prefetch(self, tile_ids: set[int], px: int) -> None:
+        """Read the uncached of ``tile_ids`` at once (each chunk decoded once), from the thumbnails when
+        they are at least ``px`` pixels (the full images are several times larger to read and hash)."""
+        todo = sorted(i for i in tile_ids if (i, px) not in self._tiles)
+        if not todo:
+            return
+        thumbs = self.pack.has_array(TILE_THUMBS) and int(self.pack.array(TILE_THUMBS).shape[1]) >= px
+        imgs = self.pack.tile_thumbs(todo) if thumbs else self.pack.tile_images(todo)
+        for i, img in zip(todo, imgs, strict=True):
+            self._keep((i, px), shrunk_tile(np.asarray(img), px))
+
     def _tile(self, tile_id: int, px: int) -> U8:
         """A tile image at ``px`` pixels (area-averaged; no-data stays black), through the cache."""
-        key = (tile_id, px)
-        img = self._tiles.pop(key, None)
+        img = self._tiles.pop((tile_id, px), None)
         if img is None:
-            img = _shrunk(np.asarray(self.pack.tile_images([tile_id])[0]), px)
+            self._prefetch({tile_id}, px)
+            img = self._tiles.pop((tile_id, px))
+        self._keep((tile_id, px), img)
+        return img
+
+    def _keep(self, key: tuple[int, int], img: U8) -> None:
         self._tiles[key] = img
         while len(self._tiles) > self.conf.cache_tiles:
             self._tiles.popitem(last=False)
-        return img
-
-
-def _shrunk(img: U8, px: int) -> U8:
-    """A tile image at ``px`` pixels, area-averaged; no-data stays black and data never turns black."""
-    if img.shape[0] == px:
-        return img
-    small = cv2.resize(img, (px, px), interpolation=cv2.INTER_AREA)
-    keep = cv2.resize(data_mask(img).astype(np.float32), (px, px), interpolation=cv2.INTER_AREA) > 0.99
-    return np.where(keep[..., None], np.maximum(small, 1), 0).astype(np.uint8)
 
 
 def _resample(image: U8, valid: Mask, s: float) -> tuple[U8, Mask]:
@@ -427,6 +484,6 @@ def _padded(field: F32, h: int, w: int) -> F32:
 
 
 __all__ = [
-    "Verification", "Verified", "Verifier", "VerifyConf", "cell_correlation", "cell_placements", "check_conf",
-    "orientation_field", "rerank",
+    "HeadingFound", "Verification", "Verified", "Verifier", "VerifyConf", "cell_correlation", "cell_placements",
+    "check_conf", "orientation_field", "rerank",
 ]
