@@ -1,4 +1,5 @@
-"""Real-time factor of ``foundloc run`` at the product's camera rate: 24 Hz, 640x512, on 2 cores.
+"""Real-time factor, frame latency and per-stage CPU profile of ``foundloc run`` on 2 cores, on a flight of
+your own (``--pack/--flight``) or a generated 24 Hz 640x512 one.
 
 One simulated flight (Pattern Eight at 60 m, 10 m/s, autumn appearance so the VPR works for its fixes)
 over a generated orthophoto; the full pipeline runs on it as ``foundloc run`` does: VIO on the frame path
@@ -46,7 +47,7 @@ PROFILE = [
     ("frame_latency", "frame", "frame latency: arrival to row written"),
     ("vpr.heading_search", "VPR", "heading search (no heading known)"),
     ("vpr.prepare", "VPR", "orthorectify the keyframe"),
-    ("vpr.extract", "VPR", "ViT backbone"),
+    ("vpr.extract", "VPR", "dense features (RootSIFT or the ViT)"),
     ("vpr.vlad", "VPR", "VLAD + PCA"),
     ("vpr.search", "VPR", "index search"),
     ("vpr.screen", "VPR", "coarse correlation screen"),

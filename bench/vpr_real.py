@@ -68,6 +68,9 @@ FC300S_FU = 3.61 / 6.17 * 1600
 # setting at a time around the chosen default (and the old one), all with the same tile grid.
 ROOTSIFT_SWEEP: dict[str, tuple[str, dict[str, Any]]] = {
     "default": ("rootsift", {}),
+    # the same descriptor by OpenCV's cv2.SIFT.compute, one keypoint at a time (the default before the
+    # vectorised runtime.features.dsift)
+    "default-opencv": ("rootsift", {"extractor": {"sift_impl": "opencv"}}),
     "rootsift-fast": ("rootsift-fast", {}),
     "160/s8/z15/k64": ("rootsift", {"extractor": {"input_hw": (160, 160), "sift_step": 8, "sift_sizes": (15.0,)}}),
     "224/s8/z12/k64": ("rootsift", {"extractor": {"input_hw": (224, 224), "sift_step": 8, "sift_sizes": (12.0,)}}),

@@ -26,13 +26,17 @@ recorded in the stage summary.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 import os
 import shutil
+import threading
 import time
 import warnings
-from collections.abc import Callable, Sequence
+from collections import deque
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -71,6 +75,7 @@ class TileConf:
     preview_max_px: int = 2048
     batch_tiles: int = 16
     gdal_cache_mb: int = 128
+    threads: int = 0  # tiles cut at once, each thread with its own GDAL datasets (0: one per CPU, at most 4)
 
 
 #: Named presets merged over :class:`TileConf`'s defaults. ``paper``: the FoundLoc paper's 40 m / 60 m grid.
@@ -89,11 +94,12 @@ _OPTION = {
     "preview_max_px": "preview_max_px",
     "batch_tiles": "batch_tiles",
     "gdal_cache_mb": "gdal_cache_mb",
+    "threads": "threads",
 }
 
 MIN_TILE_PX, MAX_TILE_PX = 16, 4096
 #: Settings that change how a build runs, not what it makes: ignored when deciding whether a pack is current.
-OPERATIONAL = frozenset({"batch_tiles", "gdal_cache_mb"})
+OPERATIONAL = frozenset({"batch_tiles", "gdal_cache_mb", "threads"})
 
 
 def content_conf(conf_dict: dict[str, Any]) -> dict[str, Any]:
@@ -119,6 +125,8 @@ def check_conf(conf: TileConf) -> None:
     for name in ("preview_max_px", "batch_tiles", "gdal_cache_mb"):
         if int(getattr(conf, name)) < 1:
             raise ConfigError(_OPTION[name], "must be >= 1")
+    if int(conf.threads) < 0:
+        raise ConfigError(_OPTION["threads"], f"must be >= 0 (0: one per CPU), got {conf.threads}")
 
 
 # --- sources -------------------------------------------------------------------------------------------
@@ -476,6 +484,13 @@ class MosaicReader:
                 mask = ds.read_masks(b, window=win, out_shape=shape, resampling=Resampling.nearest)
                 ok[i0:i1, j0:j1] |= mask > 0
         return bands[:3], ok
+
+    def copy(self) -> MosaicReader:
+        """A reader of the same sources with datasets of its own (a GDAL dataset is not thread-safe)."""
+        new = object.__new__(MosaicReader)
+        new.crs, new._rio_crs, new._resampling = self.crs, self._rio_crs, self._resampling
+        new.sources = [dataclasses.replace(s, datasets={}) for s in self.sources]
+        return new
 
     def close(self) -> None:
         for src in self.sources:
@@ -883,10 +898,13 @@ def _cut_tiles(
             on_batch(builder.n_done)
 
     report_every = max(200, n_cand // 10)  # about ten progress lines on big maps, none on small ones
-    for cand in range(start, n_cand):
+
+    def cut(r: MosaicReader, cand: int) -> Cell:
+        return cut_cell(r, grid, conf, crs, names, src_boxes, cand)
+
+    for cand, cell in _cells(reader, cut, range(start, n_cand), tile_threads(conf)):
         if cand > start and cand % report_every == 0:
             say(f"  {cand}/{n_cand} grid cells ({builder.n_done + len(rows)} tiles kept)")
-        cell = cut_cell(reader, grid, conf, crs, names, src_boxes, cand)
         best = max(best, cell.valid_fraction)
         if cell.status is CellStatus.OUTSIDE:
             skipped_outside += 1
@@ -909,6 +927,57 @@ def _cut_tiles(
         "skipped_outside": skipped_outside,
         "best_valid": best if n_done == 0 else 1.0,
     }
+
+
+def tile_threads(conf: TileConf) -> int:
+    """Threads that cut tiles: ``conf.threads``, or one per CPU this process may use, at most 4 (the warper
+    releases the GIL; beyond 4 the source reads contend)."""
+    if conf.threads > 0:
+        return int(conf.threads)
+    try:
+        n = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        n = os.cpu_count() or 1
+    return max(1, min(4, n))
+
+
+def _cells(reader: MosaicReader, cut: Callable[[MosaicReader, int], Cell], cands: range, threads: int
+           ) -> Iterator[tuple[int, Cell]]:
+    """``(cand, cut(reader, cand))`` in candidate order, cut on ``threads`` threads with a reader each and a
+    bounded look-ahead (memory stays a few batches of tiles however large the map)."""
+    if threads <= 1:
+        for cand in cands:
+            yield cand, cut(reader, cand)
+        return
+    local = threading.local()
+    readers: list[MosaicReader] = []
+    lock = threading.Lock()
+
+    def job(cand: int) -> Cell:
+        r = getattr(local, "reader", None)
+        if r is None:
+            r = local.reader = reader.copy()
+            with lock:
+                readers.append(r)
+        return cut(r, cand)
+
+    it = iter(cands)
+    try:
+        with ThreadPoolExecutor(threads, thread_name_prefix="tile") as ex:
+            ahead: deque[tuple[int, Future[Cell]]] = deque((c, ex.submit(job, c)) for c in _take(it, 4 * threads))
+            while ahead:
+                cand, fut = ahead.popleft()
+                nxt = next(it, None)
+                if nxt is not None:
+                    ahead.append((nxt, ex.submit(job, nxt)))
+                yield cand, fut.result()
+    finally:
+        for r in readers:
+            r.close()
+
+
+def _take(it: Iterator[int], n: int) -> list[int]:
+    return [c for _, c in zip(range(n), it, strict=False)]
 
 
 def resolve_conf(preset: str | None = None, **overrides: Any) -> TileConf:

@@ -89,7 +89,8 @@ def test_rerun_skips_and_other_settings_need_overwrite(tif: Path, tmp_path: Path
 
 
 def test_interrupted_build_resumes_and_matches_a_fresh_build(tif: Path, tmp_path: Path, monkeypatch) -> None:
-    conf = tiling.TileConf(stride_m=20, footprint_m=30, tile_px=32, thumb_px=8, batch_tiles=4)
+    # one thread: several read ahead, and what was read ahead of the interrupt is read again (not committed)
+    conf = tiling.TileConf(stride_m=20, footprint_m=30, tile_px=32, thumb_px=8, batch_tiles=4, threads=1)
     out = tmp_path / "r.fpack"
 
     def interrupt(n_done: int) -> None:
@@ -111,6 +112,21 @@ def test_interrupted_build_resumes_and_matches_a_fresh_build(tif: Path, tmp_path
     assert res.resumed and res.n_tiles == 12
     # preview + 20 grid cells were read exactly once over both runs: nothing committed was redone
     assert first + (len(reads) - first) == 1 + 20 and len(reads) - first < 20
+    fresh = tiling.run(conf, [tif], tmp_path / "fresh.fpack")
+    assert MapPack.open(out).pack_id == MapPack.open(fresh.path).pack_id
+
+
+def test_a_build_interrupted_on_several_threads_resumes_to_the_same_pack(tif: Path, tmp_path: Path) -> None:
+    conf = tiling.TileConf(stride_m=20, footprint_m=30, tile_px=32, thumb_px=8, batch_tiles=4, threads=3)
+    out = tmp_path / "r.fpack"
+
+    def interrupt(n_done: int) -> None:
+        if n_done >= 4:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        tiling.run(conf, [tif], out, on_batch=interrupt)
+    assert tiling.run(conf, [tif], out).resumed
     fresh = tiling.run(conf, [tif], tmp_path / "fresh.fpack")
     assert MapPack.open(out).pack_id == MapPack.open(fresh.path).pack_id
 

@@ -4,6 +4,7 @@ real shared orthophotos."""
 from __future__ import annotations
 
 import csv
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +13,7 @@ from pyproj import CRS, Geod
 
 from mapbuild import tiling
 from mapbuild.testdata import coordinate_fill, texture_fill, write_geotiff
+from runtime.errors import ConfigError
 from runtime.geo import from_lonlat, transformer
 from runtime.pack import MapPack
 
@@ -358,3 +360,26 @@ def test_tile_centres_stay_exact_when_read_from_overviews(tmp_path: Path, epsg: 
         e1, n1 = tr.transform(x0 + res * (col + 1), y0 - res * row)
         errs.append(np.hypot(e - pack.tiles.easting[i], n - pack.tiles.northing[i]) / np.hypot(e1 - e, n1 - n))
     assert pack.n_tiles >= 2 and max(errs) < 0.5
+
+
+@pytest.mark.parametrize("threads", [3])
+def test_tiles_cut_on_threads_are_the_tiles_cut_on_one(shared_data: Path, tmp_path: Path, threads: int) -> None:
+    """The real Autzen ortho (EPSG:2994 feet, so every tile goes through the warper) cut on several threads,
+    each with its own GDAL datasets: the same tiles, rows and order as on one thread."""
+    src = shared_data / "autzen" / "autzen_ortho_epsg2994.tif"
+    conf = tiling.TileConf(stride_m=90.0, footprint_m=60.0, tile_px=96, thumb_px=16, batch_tiles=5)
+    one = MapPack.open(tiling.run(dataclasses.replace(conf, threads=1), [src], tmp_path / "one.fpack").path)
+    many = MapPack.open(tiling.run(dataclasses.replace(conf, threads=threads), [src], tmp_path / "many.fpack").path)
+    assert one.n_tiles == many.n_tiles > 50
+    assert np.array_equal(one.tiles.easting, many.tiles.easting)
+    assert np.array_equal(one.tiles.northing, many.tiles.northing)
+    assert np.array_equal(one.tiles.valid_fraction, many.tiles.valid_fraction)
+    ids = list(range(one.n_tiles))
+    assert np.array_equal(np.stack(list(one.tile_images(ids))), np.stack(list(many.tile_images(ids))))
+    a, b = (dict(p.manifest["stages"]["tile"]["summary"]) for p in (one, many))
+    assert a.pop("seconds") > 0 and b.pop("seconds") > 0 and a == b
+
+
+def test_negative_tile_threads_are_refused_by_name() -> None:
+    with pytest.raises(ConfigError, match="threads"):
+        tiling.check_conf(tiling.TileConf(threads=-1))

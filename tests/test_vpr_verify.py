@@ -122,6 +122,20 @@ def test_verification_lifts_recall_across_years(pack_2018: Path, raster_2020: tu
     assert hits["verified"] >= 0.75 * len(places)
 
 
+def test_the_reference_cache_changes_nothing_but_the_work(pack_2018: Path, raster_2020: tuple) -> None:
+    """Candidates' reference fields kept between queries: the same ranking and scores as with none kept."""
+    warm = Retriever.from_pack(pack_2018)
+    cold = Retriever.from_pack(pack_2018, verify=VerifyConf(cache_references=0))
+    for e, n, h in _places(warm, 3):
+        img = _view(raster_2020, e, n, h)
+        a, b, again = (r.query(img, heading_deg=h, k=5) for r in (warm, cold, warm))
+        for x in (b, again):
+            assert np.array_equal(a.tile_ids, x.tile_ids)
+            assert a.verified is not None and x.verified is not None
+            assert np.array_equal(a.verified.scores, x.verified.scores)
+    assert warm.verifier.field_hits >= warm.verifier.conf.top_k and cold.verifier.field_hits == 0
+
+
 def test_no_heading_and_no_screen_search_keeps_the_vlad_order(pack_2018: Path, raster_2020: tuple) -> None:
     r = Retriever.from_pack(pack_2018, verify=VerifyConf(heading_search_deg=0.0))
     assert not r.verifier.searches_heading
@@ -257,6 +271,7 @@ def test_foundloc_query_reports_the_verified_ranking(pack_2018: Path, raster_202
                                                 ("max_view_px", 4), ("coarse_k", -1), ("coarse_view_px", 4),
                                                 ("coarse_vlad_weight", float("nan")), ("coarse_blur_px", -1.0),
                                                 ("whole_map_mpx", -1.0), ("heading_search_deg", 120.0),
+                                                ("cache_references", -1),
                                                 ("heading_search_deg", float("nan"))])
 def test_unusable_verification_settings_are_refused_by_name(setting: str, value: object) -> None:
     from runtime.errors import ConfigError

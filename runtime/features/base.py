@@ -35,6 +35,14 @@ class Backend(enum.Enum):
     DINO_V2 = "dinov2"
 
 
+class SiftImpl(enum.Enum):
+    """Which implementation computes dense RootSIFT: close, but not the same descriptors (a pack records its
+    own in the extractor identity's ``arch``)."""
+
+    OPENCV = "opencv"  # cv2.SIFT.compute on grid keypoints
+    DENSE = "dense"  # the whole grid at once (runtime.features.dsift): a sixth of the CPU
+
+
 class Precision(enum.Enum):
     FP32 = "fp32"
     BF16 = "bf16"
@@ -91,6 +99,9 @@ class ExtractorConf:
     sift_sizes: tuple[float, ...] = (
         12.0,
     )  # OpenCV keypoint sizes; the descriptor window is 6x this (one descriptor per size and grid point)
+    # OpenCV here, so that a pack described before this setting existed resolves to its own extractor; the
+    # presets (runtime.vpr.conf.PRESETS) choose DENSE
+    sift_impl: SiftImpl = SiftImpl.OPENCV
 
 
 # Keys of the identity that must agree between a pack and a query (precision and threads may differ:
@@ -160,6 +171,7 @@ def _norm(v: Any) -> Any:
 
 
 __all__ = [
+    "SiftImpl",
     "IDENTITY_KEYS",
     "IMAGENET_MEAN",
     "IMAGENET_STD",

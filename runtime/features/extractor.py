@@ -37,12 +37,15 @@ from runtime.features.base import (
     Facet,
     ForwardKind,
     Precision,
+    SiftImpl,
     check_identity,
     resize_rgb,
 )
+from runtime.features.dsift import dense_rootsift
 
 F32 = NDArray[np.float32]
 U8 = NDArray[np.uint8]
+DENSE_ARCH = "dense-sift-1"  # runtime.features.dsift: bump when its descriptors change
 
 
 class RootSiftExtractor:
@@ -62,6 +65,8 @@ class RootSiftExtractor:
             raise ConfigError("sift_step", f"no grid point fits a {h}x{w} image with sizes {conf.sift_sizes}")
         self._kps = [cv2.KeyPoint(float(x), float(y), float(s), 0.0) for s in conf.sift_sizes for y in ys for x in xs]
         self._sift = cv2.SIFT_create()  # type: ignore[attr-defined]
+        self._dense = conf.sift_impl is SiftImpl.DENSE
+        self._grid = ys.astype(np.int64), xs.astype(np.int64)
 
     @property
     def dim(self) -> int:
@@ -80,7 +85,7 @@ class RootSiftExtractor:
         return {
             "backend": self.conf.backend.value,
             "weights_sha256": None,
-            "arch": f"opencv-sift-{cv2.__version__.split('.')[0]}",
+            "arch": DENSE_ARCH if self._dense else f"opencv-sift-{cv2.__version__.split('.')[0]}",
             "layer": None,
             "facet": None,
             "input_hw": list(self.conf.input_hw),
@@ -93,6 +98,8 @@ class RootSiftExtractor:
 
     def __call__(self, image: U8) -> F32:
         grey = cv2.cvtColor(resize_rgb(image, self.conf.input_hw), cv2.COLOR_RGB2GRAY)
+        if self._dense:  # the keypoints' order: size-major, then row-major, as self._kps
+            return np.concatenate([dense_rootsift(grey, *self._grid, s) for s in self.conf.sift_sizes])
         kps, desc = self._sift.compute(grey, self._kps)
         if desc is None or len(kps) != len(self._kps):  # positions must stay aligned with rows
             raise ConfigError("sift_sizes", f"OpenCV kept {len(kps)} of {len(self._kps)} grid keypoints")

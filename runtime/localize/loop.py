@@ -19,6 +19,7 @@ Everything that changes during a run is in one :class:`LoopState`.
 from __future__ import annotations
 
 import math
+import statistics
 import threading
 import time
 from collections import deque
@@ -231,7 +232,7 @@ class FrameLoop:
         if st.t_last_frame is not None:
             st.intervals.append(now - st.t_last_frame)
             if len(st.intervals) >= 2:  # the camera's frame interval, robust to the gaps themselves
-                st.period_ns = int(np.median(np.asarray(st.intervals)))
+                st.period_ns = int(statistics.median(st.intervals))  # (numpy: 0.4 ms a frame for 15 numbers)
         st.t_last_frame = now
         T_odom_body, vio_status = self.odometry.frame(i, now, s.image)
         self._time("vio", time.thread_time() - cpu0, time.perf_counter() - arrive)
@@ -334,7 +335,8 @@ class FrameLoop:
                 t_submit = time.perf_counter()
                 self.worker.submit(job)
                 # a replay as fast as possible waits here for room in the VPR queue (so that every keyframe
-                # is queried); live and paced runs never do: that wait is the replay's, not the frame's
+                # is queried), or with --sync-vpr for the query itself; live and paced runs never wait: that
+                # time is the replay's, not the frame's
                 waited = time.perf_counter() - t_submit if self.worker.blocking else 0.0
                 if waited > 0.0:
                     self.timer.add("replay_wait", waited)

@@ -128,6 +128,7 @@ def _run(rc: RunConf, inputs: RunInputs, spec: Any, source: Any, pack: Any, *, s
     out = inputs.out
     out.mkdir(parents=True, exist_ok=True)
     odo = odometry if odometry is not None else make_odometry(source, rc.vio)
+    import scipy.stats  # noqa: F401  # the fusion's chi-square quantiles: a 1.5 s import, here, not in the first frame
     # make_query is looked up here, in this module, so a caller can wrap the keyframe query
     query_fn = None if no_vpr else make_query(pack, source, rc)
     external = _external_retrievals(inputs.retrievals, pack) if inputs.retrievals is not None else []

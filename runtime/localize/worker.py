@@ -141,8 +141,9 @@ class QueryWorker(Generic[K, R]):
 
     @property
     def blocking(self) -> bool:
-        """``submit`` waits for room in the queue (a replay as fast as possible) instead of dropping."""
-        return self._blocking and not self._sync
+        """``submit`` may wait: for room in the queue (a replay as fast as possible) or, synchronous, for the
+        query itself; otherwise it drops the stalest keyframe and returns at once."""
+        return self._blocking or self._sync
 
     @property
     def restarts(self) -> int:

@@ -44,7 +44,7 @@ from typing import Any
 
 from runtime.config import from_dict, to_dict
 from runtime.errors import ConfigError
-from runtime.features.base import Facet
+from runtime.features.base import Facet, SiftImpl
 from runtime.features.extractor import Backend, ExtractorConf, Precision
 from runtime.vpr.index import IndexConf, IndexKind
 from runtime.vpr.pca import PcaConf
@@ -74,11 +74,13 @@ class VprConf:
 
 PRESETS: dict[str, dict[str, Any]] = {
     "rootsift": {
-        "extractor": {"backend": Backend.ROOTSIFT, "input_hw": (224, 224), "sift_step": 6, "sift_sizes": (12.0,)},
+        "extractor": {"backend": Backend.ROOTSIFT, "input_hw": (224, 224), "sift_step": 6, "sift_sizes": (12.0,),
+                      "sift_impl": SiftImpl.DENSE},
         "vocab": {"n_clusters": 64},
     },
     "rootsift-fast": {
-        "extractor": {"backend": Backend.ROOTSIFT, "input_hw": (128, 128), "sift_step": 8, "sift_sizes": (12.0,)},
+        "extractor": {"backend": Backend.ROOTSIFT, "input_hw": (128, 128), "sift_step": 8, "sift_sizes": (12.0,),
+                      "sift_impl": SiftImpl.DENSE},
         "vocab": {"n_clusters": 64},
     },
     "anyloc-dinov1": {

@@ -96,6 +96,9 @@ class VerifyConf:
     # put none of the first 10 within 100 m. On NAIP farmland across years single frames fail either way.
     heading_search_deg: float = 15.0
     cache_tiles: int = 1024  # decoded tile images kept between queries (consecutive keyframes overlap)
+    # a candidate's reference mosaic and its orientation field, kept between queries: consecutive keyframes
+    # verify many of the same candidates (about 0.4 MB each at the working size)
+    cache_references: int = 64
 
     @property
     def screens(self) -> bool:
@@ -231,7 +234,8 @@ def check_conf(conf: VerifyConf, where: str = "verify") -> None:
     """Refuse settings no query can use, naming them as ``where.FIELD``."""
     from runtime.errors import ConfigError
 
-    for name, least in (("top_k", 1), ("coarse_k", 0), ("max_view_px", 8), ("coarse_view_px", 8)):
+    for name, least in (("top_k", 1), ("coarse_k", 0), ("max_view_px", 8), ("coarse_view_px", 8),
+                        ("cache_references", 0)):
         if getattr(conf, name) < least:
             raise ConfigError(f"{where}.{name}", f"too small: {getattr(conf, name)} (at least {least})")
     if not (math.isfinite(conf.heading_search_deg) and 0 <= conf.heading_search_deg <= 90):
@@ -265,6 +269,8 @@ class Verifier:
         self.conf = conf
         self.available = conf.method is not Verification.NONE and bool(pack.has_array(TILE_IMAGES))
         self._tiles: OrderedDict[tuple[int, int], U8] = OrderedDict()
+        self._fields: OrderedDict[tuple[Any, ...], tuple[Reference, F32]] = OrderedDict()
+        self.field_hits = 0  # reference fields found in the cache (:meth:`_reference_field`)
         self._maps: dict[tuple[int, float, int], _MapSpectrum] = {}
         self._overview: Reference | None = None  # the pack's stored overview (None: it has none)
         self._overview_read = False
@@ -294,8 +300,8 @@ class Verifier:
         near = [self._near(int(tid), half_m) for tid in np.asarray(tile_ids, np.int64)]
         self._prefetch({i for ids in near for i in ids}, work.tile_px)
         for i, ids in enumerate(near):
-            ref = self._reference(ids, work.tile_px)
-            rfield = _padded(orientation_field(ref.image, ref.valid, work.blur_px)[0], h, w)
+            ref, field = self._reference_field(ids, work.tile_px, work.blur_px)
+            rfield = _padded(field, h, w)
             cell = ref.en_to_px(ref.anchor_en)[0] + pad
             s, px = max((cell_correlation(vf, vm, rfield, work.nadir, cell, work.half_px) for vf, vm in work.fields),
                         key=lambda r: r[0])
@@ -427,6 +433,20 @@ class Verifier:
         return reference_from_tiles([self._tile(i, tile_px) for i in ids],
                                     np.stack([t.easting[ids], t.northing[ids]], axis=1),
                                     float(self.pack.grid.footprint_m) / tile_px, snap=True)
+
+    def _reference_field(self, ids: list[int], tile_px: int, blur_px: float) -> tuple[Reference, F32]:
+        """:meth:`_reference` and its :func:`orientation_field`, through the cache of recent candidates."""
+        key = (tuple(ids), tile_px, blur_px)
+        hit = self._fields.pop(key, None)
+        if hit is None:
+            ref = self._reference(ids, tile_px)
+            hit = ref, orientation_field(ref.image, ref.valid, blur_px)[0]
+        else:
+            self.field_hits += 1
+        self._fields[key] = hit
+        while len(self._fields) > self.conf.cache_references:
+            self._fields.popitem(last=False)
+        return hit
 
     def _prefetch(self, tile_ids: set[int], px: int) -> None:
         """Read the uncached of ``tile_ids`` at once (each chunk decoded once), from the thumbnails when
