@@ -22,6 +22,8 @@ from runtime.errors import ConfigError
 from runtime.localize.fusion import Baseline, FusionConf
 from runtime.localize.integrity import check_conf as check_integrity_conf
 from runtime.localize.keyframes import KeyframeConf
+from runtime.localize.strip import StripConf
+from runtime.localize.strip import check_conf as check_strip_conf
 from runtime.vio.conf import PRESETS as VIO_PRESETS
 from runtime.vio.conf import VioConf
 from runtime.vpr.large import RegionConf
@@ -70,6 +72,8 @@ class PipelineConf:
     # once aligned, search the tiles near the fused position first (runtime.vpr.large.RegionConf: radius, weak test)
     region: RegionConf = field(default_factory=RegionConf)
     onnx_model: str | None = None  # describe keyframes with this `mapbuild export-onnx` model (onnxruntime)
+    # the last few hundred metres of track mosaicked and matched against the map (runtime.localize.strip)
+    strip: StripConf = field(default_factory=StripConf)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "baseline", Baseline(self.baseline))  # accept "nf" from config layers
@@ -163,6 +167,7 @@ def check_run_conf(conf: RunConf) -> None:
         raise ConfigError("vpr.threads", f"must be at least 1, got {conf.vpr.threads}")
     check_verify_conf(conf.vpr.verify, "vpr.verify")
     check_integrity_conf(conf.pipeline.fusion.integrity, "pipeline.fusion.integrity")
+    check_strip_conf(conf.pipeline.strip, "pipeline.strip")
 
 
 def read_conf_file(path: Path) -> dict[str, Any]:

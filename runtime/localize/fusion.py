@@ -46,6 +46,7 @@ from runtime.localize.alignment import AlignConf, Alignment, align_window
 from runtime.localize.ekf import Corrector, EkfConf, PositionEkf, blind_std, shift_observation
 from runtime.localize.filtering import FilterConf, FilteredObservation, filter_candidates
 from runtime.localize.integrity import IntegrityConf, IntegrityMonitor, Verdict, protection_level
+from runtime.localize.strip import StripEvidence, StripFixConf
 from runtime.types import FixStatus, VioStatus
 
 F64 = NDArray[np.float64]
@@ -149,6 +150,8 @@ class FusionConf:
     drift: DriftConf = field(default_factory=DriftConf)
     # when a window alignment may anchor the filter and when a fix is in doubt (runtime.localize.integrity)
     integrity: IntegrityConf = field(default_factory=IntegrityConf)
+    # when accepted strip matches (runtime.localize.strip) anchor the filter
+    strip: StripFixConf = field(default_factory=StripFixConf)
 
 
 @dataclass(frozen=True)
@@ -187,6 +190,8 @@ class FusionCounts:
     updates: dict[str, int] = field(default_factory=lambda: {c.value: 0 for c in Corrector})
     lost_reasons: dict[str, int] = field(default_factory=lambda: {r.value: 0 for r in LostReason})
     rejections: dict[str, int] = field(default_factory=lambda: {c.value: 0 for c in Corrector})
+    strip_fixes: int = 0  # accepted strip matches fused
+    strip_anchors: int = 0  # fixes earned by strip matches on different ground agreeing
 
 
 class Fusion:
@@ -247,6 +252,7 @@ class Fusion:
         self._gap_marker: tuple[int, int] | None = None
         self._jumps: deque[tuple[int, F64]] = deque(maxlen=64)  # odometry discontinuities (time, jump)
         self._reg_ground: deque[F64] = deque(maxlen=16)  # odom positions of the recent registration fixes
+        self.strips = StripEvidence(conf.strip)  # the accepted strip matches of this odom frame
         if baseline is Baseline.VIO_IP and initial_pose is None:
             raise ValueError("the vio-ip baseline needs the initial pose")
 
@@ -545,8 +551,30 @@ class Fusion:
         return self._instant_update(np.asarray(p_odom_capture, float)[:3], np.asarray(en_map, float)[:2],
                                     np.asarray(cov, float)[:2, :2], Corrector.REGISTRATION, t_capture_ns)
 
+    def on_strip(self, t_capture_ns: int, p_odom_capture: F64, en_map: F64, cov: F64, yaw_map_odom: float,
+                 travel_m: float) -> bool:
+        """An accepted strip match ending at the keyframe captured at ``t_capture_ns``
+        (:mod:`runtime.localize.strip`): its yaw orthorectifies the next queries; unanchored (or lost), it
+        anchors the filter once it agrees with one on other ground (:class:`StripEvidence`). True when it did:
+        the match is then in the filter's state and must not be fused again as the keyframe's observation."""
+        if self.baseline is not Baseline.FULL:
+            return False
+        self.counts.strip_fixes += 1
+        pc = np.asarray(p_odom_capture, float)[:3] + self._jump_since(int(t_capture_ns))
+        self.registration_yaw_map_odom = float(yaw_map_odom)
+        al = self.strips.add(int(t_capture_ns), pc, float(yaw_map_odom), en_map, cov, travel_m)
+        if al is None or (self.ekf is not None and self.status is FixStatus.ALIGNED):
+            return False
+        p_now = self._now_odom(pc)
+        drift = (self.drift_frac * float(np.linalg.norm(p_now[:2] - pc[:2]))) ** 2
+        R = al.cov_at(p_now) + (drift + self.blind_var_since(int(t_capture_ns))) * np.eye(2)
+        self.counts.strip_anchors += 1
+        self._anchor(al, al.apply(p_now), R, int(t_capture_ns))
+        return True
+
     def on_odometry_reset(self) -> None:
         """The VIO restarted in a new odom frame: the window and the alignment no longer apply."""
+        self.strips.clear()
         self.window.clear()
         self._p_last = None
         self._guess = None

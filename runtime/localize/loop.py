@@ -43,8 +43,10 @@ from runtime.localize.query import (
     registration_yaw_map_odom,
     search_prior,
 )
-from runtime.localize.recorders import OdometryLog, RetrievalLog, Timer, TruthLog
+from runtime.localize.recorders import OdometryLog, RetrievalLog, StripLog, Timer, TruthLog
 from runtime.localize.sensors import Nearest
+from runtime.localize.strip import AGREE_CHI2 as STRIP_AGREE_CHI2
+from runtime.localize.strip import StripCounts
 from runtime.localize.vio_ip import initial_pose_from_truth, ip_alignment
 from runtime.localize.worker import Done, Durations, QueryWorker
 from runtime.output import TrajectoryRow
@@ -102,6 +104,7 @@ class LoopState:
     compass_misses: int = 0  # compass-guided keyframes in a row without an accepted registration
     compass_probes: int = 0  # probe offsets tried (the next one is compass_probe_deg[compass_probes % n])
     interrupted: bool = False
+    strip: StripCounts = field(default_factory=StripCounts)
 
 
 @dataclass
@@ -124,7 +127,7 @@ class FrameLoop:
                  writer: Any, sinks: Sequence[Callable[[TrajectoryRow], object]], odometry_log: OdometryLog,
                  retrieval_log: RetrievalLog, truth: TruthLog | None, truth_flight: Any, pack: Any,
                  live: bool, has_range: bool, has_heading: bool, say: Callable[[str], None],
-                 n_known: int | None) -> None:
+                 n_known: int | None, strip_log: StripLog | None = None) -> None:
         self.conf = conf
         self.geometry = geometry
         self.odometry = odometry
@@ -134,6 +137,7 @@ class FrameLoop:
         self.sinks = list(sinks)
         self.odometry_log = odometry_log
         self.retrieval_log = retrieval_log
+        self.strip_log = strip_log if strip_log is not None else StripLog(None)
         self.truth = truth
         self._truth_flight = truth_flight
         self._pack = pack
@@ -276,17 +280,39 @@ class FrameLoop:
                 st.compass_misses = 0 if reg is not None else st.compass_misses + 1
             if d.item.compass_deg is not None:
                 fusion.on_compass(compass_yaw_map_odom(d.item.compass_deg, d.item.R_odom_body, self._convergence))
-            fusion.on_retrieval(d.item.t_ns, d.item.p_odom, r.en_map, r.scores, reg)
+            strip = self._strip(r)
+            fusion.on_retrieval(d.item.t_ns, d.item.p_odom, r.en_map, r.scores, reg if strip is None else strip)
             if reg is not None:
                 st.n_registered += 1
                 y = registration_yaw_map_odom(r, d.item.R_odom_body)
-                if y is not None:
+                if y is not None and strip is None:
                     fusion.on_registration_heading(y)
             self.timer.add("vpr_latency", d.latency_s)
             for name, (cpu, wall) in r.stages.items():
                 self._time(f"vpr.{name}", cpu, wall)
         if done:
             self._time("fusion.retrievals", time.thread_time() - c0, time.perf_counter() - w0)
+
+    def _strip(self, r: QueryResult) -> tuple[F64, F64] | None:
+        """An accepted strip match as the keyframe's fix (it replaces a registration that disagrees with it:
+        the strip is the stronger evidence, the registration the finer), its yaw the next queries' heading."""
+        m, st = r.strip, self.state
+        if m is None:
+            return None
+        st.strip.add(m)
+        self.strip_log.add(m)
+        if not m.accepted:
+            return None
+        assert st.fusion is not None
+        anchored = st.fusion.on_strip(m.t_ns, m.p_odom, m.en_map, m.cov, m.yaw_map_odom, m.travel_m)
+        reg = r.registered
+        if anchored:
+            return None
+        if reg is not None:
+            d = np.asarray(reg[0], float)[:2] - m.en_map
+            if float(d @ np.linalg.solve(m.cov + np.asarray(reg[1], float)[:2, :2], d)) <= STRIP_AGREE_CHI2:
+                return None
+        return m.en_map, m.cov
 
     def on_camera_gap(self, now_ns: int) -> None:
         """Rows at camera rate while no frame comes (the IMU still does): the odometry's IMU prediction
@@ -381,7 +407,7 @@ class FrameLoop:
         yaw_mb, source = fusion.query_heading(math.atan2(T[1, 0], T[0, 0]), registration=self.conf.registration_heading)
         return QueryJob(f.t_ns, f.index, f.image, T[:3, :3].copy(), f.p_odom, agl, yaw_mb, self.heading.value(f.t_ns),
                         source if source is not None else HeadingSource.ALIGNMENT, search_prior(fusion),
-                        self._compass_offset() if yaw_mb is None else 0.0)
+                        self._compass_offset() if yaw_mb is None else 0.0, self.state.n_resets)
 
     def _compass_offset(self) -> float:
         """The compass probe offset for the next compass-guided keyframe (0 while the compass registers)."""

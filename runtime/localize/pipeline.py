@@ -50,6 +50,7 @@ from runtime.localize.recorders import (
     TRUTH_DIR,
     OdometryLog,
     RetrievalLog,
+    StripLog,
     TruthLog,
     abandon_on_error,
     finish_report,
@@ -148,6 +149,7 @@ def _run(rc: RunConf, inputs: RunInputs, spec: Any, source: Any, pack: Any, *, s
     odo_log = OdometryLog(out)
     truth = TruthLog(out / TRUTH_DIR, source, spec) if Stream.GNSS in source.streams else None
     ret_log = RetrievalLog(out, enabled=worker is not None)
+    strip_log = StripLog(out if worker is not None else None)
     try:
         writer = TrajectoryWriter(out, conf.flush_every_s)
     except BaseException:
@@ -161,10 +163,11 @@ def _run(rc: RunConf, inputs: RunInputs, spec: Any, source: Any, pack: Any, *, s
                      sinks=sinks, odometry_log=odo_log, retrieval_log=ret_log, truth=truth,
                      truth_flight=truth_flight(source, spec), pack=pack, live=bool(getattr(source, "live", False)),
                      has_range=Stream.RANGE in source.streams, has_heading=Stream.HEADING in source.streams,
-                     say=say, n_known=n_known)
+                     say=say, n_known=n_known, strip_log=strip_log)
     with writer, abandon_on_error(odo_log, truth):
         loop.replay(source, stop)
     ret_log.close()
+    strip_log.close()
     wall = time.perf_counter() - loop.wall0
     odo_log.close()
     if truth is not None:

@@ -24,6 +24,7 @@ from runtime.timing import StageClock
 from runtime.types import F64, FixStatus
 
 if TYPE_CHECKING:
+    from runtime.localize.strip import StripMatch
     from runtime.vpr.large import RegionResult
 
 
@@ -42,6 +43,7 @@ class QueryJob:
     heading_source: HeadingSource = HeadingSource.ALIGNMENT  # where yaw_map_body came from
     prior: tuple[F64, F64] | None = None  # fused (en, cov) after a trusted alignment: region search first
     compass_offset_deg: float = 0.0  # added to the compass heading (a probe past a compass bias)
+    odom_epoch: int = 0  # VIO resets so far: the odometry frame p_odom and R_odom_body are in
 
 
 @dataclass(frozen=True)
@@ -73,6 +75,7 @@ class QueryResult:
     agl_m: float | None = None
     region: dict[str, Any] | None = None  # SearchOutcome.record(): how the region search answered
     registration: RegistrationOutcome | None = None  # None: not attempted
+    strip: StripMatch | None = None  # the match of the strip this keyframe ends (None: none was due)
     # (cpu_s, wall_s) per stage of the query (runtime.timing.StageClock): what the profile of a run sums
     stages: dict[str, tuple[float, float]] = field(default_factory=dict)
 
@@ -89,6 +92,8 @@ class QueryResult:
             r = self.registration
             d["registration"] = {"ok": r.ok, "reason": r.reason, "inliers": r.inliers,
                                  "heading_correction_deg": r.heading_correction_deg}
+        if self.strip is not None:
+            d["strip"] = self.strip.record()
         return d
 
 
@@ -178,6 +183,7 @@ def make_query(pack: Any, flight: Any, conf: PipelineConf | RunConf) -> Callable
     convergence = pack_convergence(pack)
 
     searches = retriever.verifier.searches_heading
+    strips = _strip_tracker(pack, flight, conf)
 
     def query(job: QueryJob) -> QueryResult:
         clock = StageClock()
@@ -203,9 +209,32 @@ def make_query(pack: Any, flight: Any, conf: PipelineConf | RunConf) -> Callable
         if use_reg and job.agl_m:
             with clock("register"):
                 reg = _register(pack, views[best], tid, en, sc, conf)
-        return QueryResult(tid, sc, en, source, yaws[best], job.agl_m, found.record(), reg, clock.stages)
+        strip = None
+        if strips is not None:
+            with clock("strip"):
+                strip = _strip(strips, job)
+        return QueryResult(tid, sc, en, source, yaws[best], job.agl_m, found.record(), reg, strip, clock.stages)
 
     return query
+
+
+def _strip_tracker(pack: Any, flight: Any, conf: PipelineConf) -> Any:
+    """The run's strip matching (:mod:`runtime.localize.strip`; FULL with the pack's overview only)."""
+    from runtime.localize.strip import StripTracker
+
+    if not conf.strip.enabled or conf.baseline is not Baseline.FULL or not can_register(pack):
+        return None
+    return StripTracker(pack, flight.camera, conf.strip)
+
+
+def _strip(strips: Any, job: QueryJob) -> StripMatch | None:
+    """The keyframe joins the strip; the search narrows around the alignment's yaw once the fix is trusted."""
+    aligned = None
+    if job.prior is not None and job.yaw_map_body is not None and job.heading_source is HeadingSource.ALIGNMENT:
+        aligned = job.yaw_map_body - math.atan2(job.R_odom_body[1, 0], job.R_odom_body[0, 0])
+    m: StripMatch | None = strips.on_keyframe(job.t_ns, job.image, job.R_odom_body, job.p_odom, job.agl_m,
+                                              job.odom_epoch, aligned)
+    return m
 
 
 def _headings(job: QueryJob, convergence: float, n_rot: int, searches: bool = False

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import math
 import os
 import shutil
 from collections.abc import Iterator, Sequence
@@ -30,6 +31,7 @@ if TYPE_CHECKING:
 
 TRUTH_DIR = "truth"
 RETRIEVALS_CSV = "retrievals.csv"
+STRIPS_CSV = "strips.csv"
 
 
 @dataclass
@@ -64,6 +66,39 @@ class RetrievalLog:
 
     def close(self) -> None:
         self._f.close()
+
+
+class StripLog:
+    """``strips.csv``: one row per strip match (:mod:`runtime.localize.strip`), accepted or not, with the map
+    position it gives the newest keyframe: the diagnostics of the strongest evidence a run has (written only
+    when strip matching runs; ``out`` None: nowhere)."""
+
+    HEADER = ("timestamp_ns,easting,northing,std_e,std_n,yaw_map_odom_deg,peak,runner_up,accepted,full_search,"
+              "n_yaws,track_m,cpu_ms\n")
+
+    def __init__(self, out: Path | None) -> None:
+        self.errors = 0
+        self._path = None if out is None else out / STRIPS_CSV
+        self._f: Any = None
+
+    def add(self, m: Any) -> None:
+        if self._path is None:
+            return
+        try:  # a by-product, like retrievals.csv: a full disk must not stop the fusion
+            if self._f is None:
+                self._f = open(self._path, "w", encoding="utf-8")  # noqa: SIM115
+                self._f.write(self.HEADER)
+            sd = np.sqrt(np.diag(m.cov))
+            self._f.write(f"{m.t_ns},{m.en_map[0]:.3f},{m.en_map[1]:.3f},{sd[0]:.3f},{sd[1]:.3f},"
+                          f"{math.degrees(m.yaw_map_odom):.3f},{m.peak:.5f},{m.runner_up:.5f},{int(m.accepted)},"
+                          f"{int(m.full_search)},{m.n_yaws},{m.track_m:.1f},{1e3 * m.cpu_s:.1f}\n")
+            self._f.flush()
+        except OSError:
+            self.errors += 1
+
+    def close(self) -> None:
+        if self._f is not None:
+            self._f.close()
 
 
 class OdometryLog:
@@ -286,9 +321,11 @@ def finish_report(doc: dict[str, Any], loop: FrameLoop, inputs: Any, spec: Any,
             "keyframes_submitted": worker.stats.submitted if worker else len(external),
             "keyframes_dropped": worker.stats.dropped if worker else 0,
             "vpr_failures": worker.stats.failed if worker else 0, "late_frames": st.late_frames,
-            "vio_resets": st.n_resets, "registered": st.n_registered, "heading_sources": st.heading_sources,
+            "vio_resets": st.n_resets, "registered": st.n_registered, "strip": st.strip.record(),
+            "heading_sources": st.heading_sources,
             "vpr_restarts": worker.stats.restarts if worker else 0, "bad_frames": st.n_bad,
-            "output_write_errors": writer.write_errors + loop.retrieval_log.errors + loop.odometry_log.errors,
+            "output_write_errors": (writer.write_errors + loop.retrieval_log.errors + loop.odometry_log.errors
+                                    + loop.strip_log.errors),
             "output_rows_lost": writer.rows_lost,
             "camera_frames": st.n_seen, "camera_gaps": c.camera_gaps, "gap_rows": c.gap_rows,
             "longest_camera_gap_s": c.longest_camera_gap_ns * 1e-9,

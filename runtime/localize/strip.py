@@ -1,0 +1,558 @@
+"""Strip matching: the ground the VIO has flown over, mosaicked, matched against the map (beyond the paper).
+
+A 60 m tile of farmland is part of one field, whose crop changes every year; a few hundred metres of track
+hold field boundaries, roads, shelter belts and shores, which persist. The VIO knows how its keyframes fit
+together, so the keyframes of the last ``window_m`` of track are orthorectified with their VIO attitude and
+height into one mosaic in the odometry frame (:class:`LocalMosaic`), and that mosaic is correlated with the
+whole map (:class:`StripMatcher`): the orientation correlation of :mod:`runtime.vpr.verify` over the map's
+spectrum, generalised to a mosaic of any shape and to a search over the one absolute yaw of the whole strip
+(the odometry's yaw is arbitrary, its relative yaw good). The answer is the map pose of the odometry frame
+(yaw, translation), which places the newest keyframe; the VIO's drift over the window is the error budget.
+
+Integrity: a match is *accepted* only when its peak beats the best peak of every distinct hypothesis (another
+place, or a yaw more than ``distinct_steps`` steps away) by ``min_ratio``. That margin is what a wrong match
+does not reach: measured on the independent NAIP flight (2012 at dusk) matched against a mirrored copy of the
+2014 map (the same statistics, no true place), the ratio stayed at 1.00-1.08 on every window, while against
+the real 2014 map it was 1.16-2.4 (all within 7 m, yaw within 3 deg). The margin is calibrated only with the
+full yaw search (``yaw_range_deg`` 180: every distinct yaw competes), so that search is what runs until the
+fusion has a trusted alignment; with one, the search narrows to ``aligned_range_deg`` around its yaw and the
+fusion's innovation gate judges the result.
+
+Memory: at most ``max_keyframes`` views of ``view_px``-square at ``m_per_px`` (64 x 113 x 113 x 3 bytes, about
+2.5 MB at the defaults over a 70 m-high 90-degree lens) and the map's spectrum at ``m_per_px`` (three complex
+planes of the padded map: about 30 MB for 1 km^2). CPU per match: one mosaic, and per yaw tried one rotation,
+one orientation field and five FFTs of the map padded by half the strip's diagonal (``bench/realtime.py``
+reports the ms per match).
+The matcher refuses maps whose padded spectrum exceeds ``max_map_mpx`` (it then stays off).
+Pure image math on arrays plus the pack's stored overview; no threads.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections import deque
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from runtime.localize.alignment import Alignment
+from runtime.vpr.mosaic import Reference
+
+F64 = NDArray[np.float64]
+U8 = NDArray[np.uint8]
+Mask = NDArray[np.bool_]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class StripConf:
+    """Chosen on real imagery (the independent NAIP flight, 2012 at dusk, against the 2014 map and a mirrored
+    copy of it; ``bench/strip.py``), not on generated maps: at 2 m/px and 3-degree yaw steps every window from
+    150 m of track on put the newest keyframe within 7 m and the yaw within 3 deg; at 3-4 m/px windows
+    shorter than 300-400 m matched a wrong place."""
+
+    enabled: bool = True
+    m_per_px: float = 2.0  # mosaic and map resolution
+    window_m: float = 200.0  # track mosaicked (the newest keyframes whose track to the newest is this long)
+    min_track_m: float = 150.0  # no match on less track than this
+    every_m: float = 40.0  # track between two matches
+    min_interval_s: float = 5.0  # flight time between two matches (CPU: a full yaw search costs seconds)
+    step_deg: float = 3.0  # yaw step of the search
+    yaw_range_deg: float = 180.0  # +- searched without a trusted alignment (180: every yaw)
+    aligned_range_deg: float = 6.0  # +- searched around a trusted alignment's yaw
+    min_ratio: float = 1.15  # accepted when the peak beats every distinct hypothesis by this factor
+    distinct_steps: float = 2.5  # yaws further apart than this many steps are distinct hypotheses
+    exclusion_m: float = 30.0  # peaks further apart than this are distinct places
+    blur_px: float = 1.0  # Gaussian sigma before the gradients (mosaic pixels)
+    sigma_px: float = 1.5  # std per axis of an accepted match's position (mosaic pixels; measured 1-3.5 px)
+    max_keyframes: int = 64  # memory bound of the mosaic
+    max_map_mpx: float = 6.0  # the padded map spectrum's size limit (megapixels at m_per_px)
+
+
+def check_conf(conf: StripConf, where: str = "pipeline.strip") -> None:
+    """Refuse settings no match can use, naming them as ``where.FIELD``."""
+    from runtime.errors import ConfigError
+
+    for name in ("m_per_px", "window_m", "step_deg", "min_ratio", "max_map_mpx", "sigma_px"):
+        v = getattr(conf, name)
+        if not (math.isfinite(v) and v > 0):
+            raise ConfigError(f"{where}.{name}", f"must be a finite number > 0, got {v}")
+    for name in (
+        "min_track_m",
+        "every_m",
+        "min_interval_s",
+        "exclusion_m",
+        "blur_px",
+        "distinct_steps",
+        "aligned_range_deg",
+    ):
+        v = getattr(conf, name)
+        if not (math.isfinite(v) and v >= 0):
+            raise ConfigError(f"{where}.{name}", f"must be a finite number >= 0, got {v}")
+    if not (0 < conf.yaw_range_deg <= 180):
+        raise ConfigError(f"{where}.yaw_range_deg", f"must be in (0, 180], got {conf.yaw_range_deg}")
+    if conf.max_keyframes < 2:
+        raise ConfigError(f"{where}.max_keyframes", f"too small: {conf.max_keyframes} (at least 2)")
+
+
+@dataclass(frozen=True)
+class Strip:
+    """A rendered mosaic in the odometry frame: pixel (col, row) centre at
+    ``(nw_odom[0] + (col + 0.5) m, nw_odom[1] - (row + 0.5) m)``, ``m = m_per_px``."""
+
+    image: U8
+    valid: Mask
+    nw_odom: F64
+    m_per_px: float
+    t_ns: int  # the newest keyframe's capture time
+    p_odom: F64  # the newest keyframe's odometry position (3,)
+    track_m: float  # track length mosaicked
+    n_keyframes: int
+    view_px: int  # the largest keyframe view's side
+
+    def odom_to_px(self, p: F64) -> F64:
+        p = np.asarray(p, float)
+        m = self.m_per_px
+        return np.array([(p[0] - self.nw_odom[0]) / m - 0.5, (self.nw_odom[1] - p[1]) / m - 0.5])
+
+
+@dataclass(frozen=True)
+class StripMatch:
+    """The best pose of a strip on the map: ``q_map = R(yaw) p_odom + t``; ``en_map`` is the newest keyframe's."""
+
+    t_ns: int
+    p_odom: F64
+    en_map: F64
+    cov: F64  # (2, 2)
+    yaw_map_odom: float  # radians
+    peak: float  # normalised orientation correlation at the best pose
+    runner_up: float  # the best peak of a distinct hypothesis (-1: none)
+    accepted: bool
+    n_yaws: int
+    full_search: bool  # every yaw was tried (the acceptance margin is calibrated for this search)
+    track_m: float
+    cpu_s: float
+    travel_m: float = 0.0  # odometry track from the odometry frame's start to the newest keyframe
+
+    @property
+    def ratio(self) -> float:
+        return self.peak / self.runner_up if self.runner_up > 0 else math.inf
+
+    def record(self) -> dict[str, Any]:
+        return {
+            "accepted": self.accepted,
+            "peak": round(self.peak, 4),
+            "runner_up": round(self.runner_up, 4),
+            "yaw_map_odom_deg": round(math.degrees(self.yaw_map_odom), 2),
+            "n_yaws": self.n_yaws,
+            "full_search": self.full_search,
+            "track_m": round(self.track_m, 1),
+            "cpu_ms": round(1e3 * self.cpu_s, 1),
+        }
+
+
+@dataclass(frozen=True)
+class StripFixConf:
+    """When accepted strip matches anchor the fusion (:class:`StripEvidence`). Two accepted matches whose
+    windows see different ground (their newest keyframes ``separation_m`` apart in the odometry: the strip
+    window) must place each other inside the gate of their combined errors, with no accepted match between
+    or after them disagreeing. A wrong match recurs on the same ground (consecutive windows share most of it)
+    but not on new ground, where it would have to hit the same wrong pose by chance."""
+
+    enabled: bool = True
+    separation_m: float = 200.0  # the strip window (StripConf.window_m): the two windows share no ground
+    yaw_sigma_deg: float = 2.0  # of one match (measured within 3 deg at 3-deg steps)
+    agree_yaw_deg: float = 6.0  # two steps of the search
+    gate_chi2: float = 9.21  # chi-square(2) 99 %
+    drift_frac: float = 0.02  # odometry drift over the separation (consumer VIO)
+
+
+class StripEvidence:
+    """The accepted strip matches of one odometry frame, and whether they have earned a fix."""
+
+    def __init__(self, conf: StripFixConf) -> None:
+        self.conf = conf
+        # (t, p_odom, yaw, t_map, cov, travel)
+        self._fixes: deque[tuple[int, F64, float, F64, F64, float]] = deque(maxlen=16)
+        self.confirmations = 0
+
+    def clear(self) -> None:
+        self._fixes.clear()
+
+    def add(
+        self, t_ns: int, p_odom: F64, yaw_map_odom: float, en_map: F64, cov: F64, travel_m: float
+    ) -> Alignment | None:
+        """An accepted match; the alignment it confirms with an earlier one on other ground, or None."""
+        c = self.conf
+        p = np.asarray(p_odom, float)[:2]
+        R = _rot2(yaw_map_odom)
+        t = np.asarray(en_map, float)[:2] - R @ p
+        new = (int(t_ns), p.copy(), float(yaw_map_odom), t, np.asarray(cov, float)[:2, :2].copy(), float(travel_m))
+        agree = [self._agree(f, new) for f in self._fixes]
+        # a disagreeing match breaks the chain: only the matches after it can confirm
+        last_bad = max((i for i, a in enumerate(agree) if not a), default=-1)
+        chain = list(self._fixes)[last_bad + 1 :]
+        self._fixes.append(new)
+        apart = [
+            f
+            for f in chain
+            if travel_m - f[5] >= c.separation_m and float(np.linalg.norm(f[1] - p)) >= 0.5 * c.separation_m
+        ]
+        if not c.enabled or not apart:
+            return None
+        self.confirmations += 1
+        sy = math.radians(c.yaw_sigma_deg)
+        cov3 = np.diag([sy**2, new[4][0, 0], new[4][1, 1]])
+        return Alignment(
+            yaw=new[2], t=t, cov=cov3, inliers=np.ones(len(chain) + 1, bool), extent_m=c.separation_m, trusted=True
+        )
+
+    def _agree(self, a: tuple[int, F64, float, F64, F64, float], b: tuple[int, F64, float, F64, F64, float]) -> bool:
+        c = self.conf
+        if abs(_wrap_deg(math.degrees(a[2] - b[2]))) > c.agree_yaw_deg:
+            return False
+        lever = float(np.linalg.norm(a[1] - b[1]))
+        d = (_rot2(b[2]) @ a[1] + b[3]) - (_rot2(a[2]) @ a[1] + a[3])  # a's keyframe under b's pose vs a's
+        S = a[4] + b[4] + ((c.drift_frac * lever) ** 2 + (math.radians(c.yaw_sigma_deg) * lever) ** 2) * np.eye(2)
+        return float(d @ np.linalg.solve(S, d)) <= c.gate_chi2
+
+
+def _rot2(yaw: float) -> F64:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s], [s, c]])
+
+
+# a registration within this chi-square (2 dof, 99 %) of an accepted strip match agrees with it
+AGREE_CHI2 = 9.21
+
+
+@dataclass
+class StripCounts:
+    """What the run's strip matches did (``run.json`` ``strip``)."""
+
+    matches: int = 0
+    accepted: int = 0
+    full_searches: int = 0  # matches over every yaw (no trusted alignment yet)
+    cpu_ms: list[float] = field(default_factory=list)
+
+    def add(self, m: StripMatch) -> None:
+        self.matches += 1
+        self.accepted += int(m.accepted)
+        self.full_searches += int(m.full_search)
+        self.cpu_ms.append(1e3 * m.cpu_s)
+
+    def record(self) -> dict[str, Any]:
+        cpu = np.asarray(self.cpu_ms, float)
+        return {
+            "matches": self.matches,
+            "accepted": self.accepted,
+            "full_searches": self.full_searches,
+            "cpu_ms_p50": round(float(np.median(cpu)), 1) if cpu.size else None,
+            "cpu_ms_max": round(float(cpu.max()), 1) if cpu.size else None,
+        }
+
+
+class LocalMosaic:
+    """The newest keyframes' odometry-frame views (north = odometry +y), within ``window_m`` of track."""
+
+    def __init__(self, conf: StripConf) -> None:
+        self.conf = conf
+        self._kfs: deque[tuple[int, F64, U8, Mask]] = deque(maxlen=conf.max_keyframes)
+
+    def __len__(self) -> int:
+        return len(self._kfs)
+
+    def clear(self) -> None:
+        self._kfs.clear()
+
+    def add(self, t_ns: int, p_odom: F64, image: U8, valid: Mask) -> None:
+        """A keyframe's view centred on its nadir point, at ``m_per_px``, in the odometry frame."""
+        self._kfs.append((int(t_ns), np.asarray(p_odom, float)[:3].copy(), image, valid))
+        while len(self._kfs) > 2 and self._track(1) >= self.conf.window_m:
+            self._kfs.popleft()
+
+    def track_m(self) -> float:
+        return self._track(0)
+
+    def _track(self, start: int) -> float:
+        p = np.array([k[1][:2] for k in list(self._kfs)[start:]])
+        return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()) if len(p) > 1 else 0.0
+
+    def render(self) -> Strip | None:
+        """The views averaged where they overlap (later VIO poses are not re-read: each view is placed with the
+        pose it was captured with); None when empty."""
+        if not self._kfs:
+            return None
+        m = self.conf.m_per_px
+        P = np.array([k[1][:2] for k in self._kfs])
+        half = max(max(k[3].shape) for k in self._kfs) / 2 + 1
+        e0, n1 = float(P[:, 0].min()) - half * m, float(P[:, 1].max()) + half * m
+        w = int(math.ceil((P[:, 0].max() - P[:, 0].min()) / m + 2 * half)) + 1
+        h = int(math.ceil((P[:, 1].max() - P[:, 1].min()) / m + 2 * half)) + 1
+        acc = np.zeros((h, w, 3), np.float32)
+        cnt = np.zeros((h, w), np.float32)
+        for _, p, img, val in self._kfs:
+            vh, vw = val.shape
+            c0 = int(round((p[0] - e0) / m - 0.5 - (vw - 1) / 2))
+            r0 = int(round((n1 - p[1]) / m - 0.5 - (vh - 1) / 2))
+            wgt = val.astype(np.float32)
+            acc[r0 : r0 + vh, c0 : c0 + vw] += img.astype(np.float32) * wgt[..., None]
+            cnt[r0 : r0 + vh, c0 : c0 + vw] += wgt
+        valid = cnt > 0
+        image = np.asarray(acc / np.maximum(cnt, 1.0)[..., None], np.uint8)
+        newest = self._kfs[-1]
+        return Strip(
+            image,
+            valid,
+            np.array([e0, n1]),
+            m,
+            newest[0],
+            newest[1].copy(),
+            self.track_m(),
+            len(self._kfs),
+            int(max(max(k[3].shape) for k in self._kfs)),
+        )
+
+
+class StripMatcher:
+    """Correlates strips with the whole map of one pack at ``m_per_px`` (the map's spectrum built on first use)."""
+
+    def __init__(self, pack: Any, conf: StripConf) -> None:
+        check_conf(conf)
+        self.pack = pack
+        self.conf = conf
+        self._specs: dict[int, Any] = {}  # by padding
+        self._ref: Reference | None = None
+        self._field: Any = None
+        self.refused: str | None = None  # why the matcher is off (a map too large), once known
+
+    def match(self, strip: Strip, yaw_deg: float | None = None, range_deg: float | None = None) -> StripMatch | None:
+        """The strip's best map pose over the yaws ``yaw_deg +- range_deg`` (default: every yaw); None when the
+        map is too large for the matcher or the strip too small to correlate."""
+        from runtime.vpr.verify import orientation_field
+
+        c0 = time.thread_time()
+        c = self.conf
+        rng = c.yaw_range_deg if range_deg is None or yaw_deg is None else min(float(range_deg), 180.0)
+        centre = 0.0 if yaw_deg is None else float(yaw_deg)
+        n_side = int(math.floor(rng / c.step_deg + 1e-9))
+        yaws = centre + c.step_deg * np.arange(-n_side, n_side + 1)
+        if rng >= 180.0:
+            yaws = np.arange(0.0, 360.0, c.step_deg)
+        spec = self._spectrum(strip)
+        if spec is None or int(strip.valid.sum()) < 64:
+            return None
+        px_new = strip.odom_to_px(strip.p_odom)
+        peaks: list[tuple[float, float, F64, float]] = []  # (peak, yaw, newest keyframe's padded map px, 2nd)
+        for yaw in yaws:
+            img, val, M = _rotated(strip.image, strip.valid, float(yaw))
+            f, m = orientation_field(img, val, c.blur_px)
+            ncc = spec.ncc(f, m)
+            iy, ix = np.unravel_index(int(np.argmax(ncc)), ncc.shape)
+            at = M[:, :2] @ px_new + M[:, 2] + np.array([ix, iy], float)
+            second = _second_peak(ncc, int(ix), int(iy), c.exclusion_m / c.m_per_px)
+            peaks.append((float(ncc[iy, ix]), float(yaw), at, second))
+        if not peaks:
+            return None
+        best = max(peaks, key=lambda p: p[0])
+        runner = best[3]
+        for s, yaw, at, _ in peaks:
+            far = float(np.linalg.norm(at - best[2])) * c.m_per_px > c.exclusion_m
+            if far or abs(_wrap_deg(yaw - best[1])) > c.distinct_steps * c.step_deg:
+                runner = max(runner, s)
+        en = spec.ref.px_to_en(best[2] - spec.pad)[0]
+        ratio = best[0] / runner if runner > 0 else math.inf
+        sigma = c.sigma_px * c.m_per_px
+        return StripMatch(
+            strip.t_ns,
+            strip.p_odom,
+            en,
+            sigma**2 * np.eye(2),
+            math.radians(best[1]),
+            best[0],
+            runner,
+            bool(ratio >= c.min_ratio and best[0] > 0),
+            len(peaks),
+            rng >= 180.0,
+            strip.track_m,
+            time.thread_time() - c0,
+        )
+
+    def _spectrum(self, strip: Strip) -> Any:
+        """The map's orientation-field spectrum, padded by half the strip's diagonal (a turned strip fits in its
+        diagonal; placements read are those with the strip's centre on the map, half of it off at most), in
+        steps of 32 px so that a flight needs one or two; None (and :attr:`refused` set) when the largest the
+        window can need exceeds ``max_map_mpx``."""
+        from runtime.vpr.overview import overview_at
+        from runtime.vpr.verify import _MapSpectrum, _padded, orientation_field
+
+        if self.refused is not None:
+            return None
+        c = self.conf
+        e0, n0, e1, n1 = self.pack.bounds
+        w_px, h_px = (e1 - e0) / c.m_per_px, (n1 - n0) / c.m_per_px
+        worst = math.sqrt(2.0) * (c.window_m / c.m_per_px + strip.view_px)
+        if (w_px + worst) * (h_px + worst) / 1e6 > c.max_map_mpx:
+            self.refused = (
+                f"the map at {c.m_per_px} m/px padded for the strip is up to "
+                f"{(w_px + worst) * (h_px + worst) / 1e6:.1f} Mpx, over pipeline.strip.max_map_mpx "
+                f"{c.max_map_mpx}"
+            )
+            log.warning("strip matching off: %s", self.refused)
+            return None
+        pad = 32 * math.ceil((0.5 * math.hypot(*strip.valid.shape) + 2) / 32)
+        if pad not in self._specs:
+            if self._ref is None:
+                self._ref = overview_at(self.pack, c.m_per_px)
+                self._field = orientation_field(self._ref.image, self._ref.valid, c.blur_px)[0]
+            while len(self._specs) >= 2:
+                self._specs.pop(next(iter(self._specs)))
+            self._specs[pad] = _MapSpectrum(self._ref, _padded(self._field, pad, pad), pad)
+        return self._specs[pad]
+        from runtime.vpr.overview import overview_at
+        from runtime.vpr.verify import _MapSpectrum, _padded, orientation_field
+
+        c = self.conf
+        self._pad = int(math.ceil(math.sqrt(2.0) * (c.window_m / c.m_per_px + strip.view_px))) + 2
+        e0, n0, e1, n1 = self.pack.bounds
+        mpx = ((e1 - e0) / c.m_per_px + 2 * self._pad) * ((n1 - n0) / c.m_per_px + 2 * self._pad) / 1e6
+        if mpx > c.max_map_mpx:
+            self.refused = (
+                f"the map at {c.m_per_px} m/px padded for the strip is {mpx:.1f} Mpx, over "
+                f"pipeline.strip.max_map_mpx {c.max_map_mpx}"
+            )
+            log.warning("strip matching off: %s", self.refused)
+            return None
+        ref: Reference = overview_at(self.pack, c.m_per_px)
+        field = _padded(orientation_field(ref.image, ref.valid, c.blur_px)[0], self._pad, self._pad)
+        self._spec = _MapSpectrum(ref, field, self._pad)
+        return self._spec
+
+
+class StripTracker:
+    """The strip matching of one run, owned by the thread that runs the keyframe queries: each keyframe's
+    odometry-frame view joins the mosaic, and every ``every_m`` / ``min_interval_s`` the strip is matched.
+    The odometry epoch (the number of VIO resets) tells it when the odometry frame changed."""
+
+    def __init__(self, pack: Any, camera: Any, conf: StripConf) -> None:
+        self.conf = conf
+        self.camera = camera
+        self.mosaic = LocalMosaic(conf)
+        self.matcher = StripMatcher(pack, conf)
+        self.epoch = 0
+        self._travel = 0.0  # odometry track since the epoch began
+        self._p_prev: F64 | None = None
+        self._last: tuple[int, float] | None = None  # (t_ns, travel) of the last match
+
+    def on_keyframe(
+        self,
+        t_ns: int,
+        image: U8,
+        R_odom_body: F64,
+        p_odom: F64,
+        agl_m: float | None,
+        epoch: int,
+        aligned_yaw_map_odom: float | None = None,
+    ) -> StripMatch | None:
+        """Add the keyframe; the match of the strip it ends when one is due. ``aligned_yaw_map_odom``: a
+        trusted alignment's yaw (the search narrows around it), None: every yaw is searched."""
+        if epoch != self.epoch:
+            self.on_odometry_reset(epoch)
+        if not self.conf.enabled or agl_m is None or not agl_m > 0 or self.matcher.refused is not None:
+            return None
+        view = self._view(image, R_odom_body, float(agl_m))
+        p = np.asarray(p_odom, float)
+        if self._p_prev is not None:
+            self._travel += float(np.linalg.norm(p[:2] - self._p_prev[:2]))
+        self._p_prev = p.copy()
+        self.mosaic.add(t_ns, p, view.image, view.valid)
+        if not self._due(t_ns) or self.mosaic.track_m() < self.conf.min_track_m:
+            return None
+        strip = self.mosaic.render()
+        if strip is None:
+            return None
+        self._last = (int(t_ns), self._travel)
+        if aligned_yaw_map_odom is None:
+            m = self.matcher.match(strip)
+        else:
+            m = self.matcher.match(strip, math.degrees(aligned_yaw_map_odom), self.conf.aligned_range_deg)
+        return None if m is None else replace(m, travel_m=self._travel)
+
+    def on_odometry_reset(self, epoch: int) -> None:
+        """The VIO restarted in a new frame: the views placed in the old one no longer fit."""
+        self.epoch = epoch
+        self.mosaic.clear()
+        self._travel, self._p_prev, self._last = 0.0, None, None
+
+    def _due(self, t_ns: int) -> bool:
+        if self._last is None:
+            return True
+        t, travel = self._last
+        return (t_ns - t) * 1e-9 >= self.conf.min_interval_s and self._travel - travel >= self.conf.every_m
+
+    def _view(self, image: U8, R_odom_body: F64, agl_m: float) -> Any:
+        """The keyframe orthorectified onto the ground in the odometry frame (north = odometry +y), centred on
+        its nadir point, large enough for the whole image footprint of a level camera."""
+        from runtime.vpr.prepare import ViewCentre, prepare_view
+
+        cam = self.camera
+        side_m = 1.15 * agl_m * max(cam.width / cam.fu, cam.height / cam.fv)
+        n = int(side_m / self.conf.m_per_px) | 1
+        R = np.asarray(R_odom_body, float) @ cam.T_body_cam_matrix[:3, :3]
+        return prepare_view(
+            image,
+            out_px=n,
+            camera=cam,
+            R_world_cam=R,
+            agl_m=agl_m,
+            m_per_px=self.conf.m_per_px,
+            centre=ViewCentre.NADIR,
+        )
+
+
+def _rotated(image: U8, valid: Mask, yaw_deg: float) -> tuple[U8, Mask, F64]:
+    """The odometry-frame mosaic turned into the map frame by ``yaw_deg`` (counter-clockwise: north-up images
+    turn as the ENU plane does), on a canvas holding all of it; and the 2x3 pixel map of that turn."""
+    h, w = valid.shape
+    c = ((w - 1) / 2.0, (h - 1) / 2.0)
+    M = cv2.getRotationMatrix2D(c, yaw_deg, 1.0)
+    cs, sn = abs(M[0, 0]), abs(M[0, 1])
+    nw, nh = int(h * sn + w * cs) + 2, int(h * cs + w * sn) + 2
+    M[0, 2] += (nw - 1) / 2.0 - c[0]
+    M[1, 2] += (nh - 1) / 2.0 - c[1]
+    img = np.asarray(cv2.warpAffine(image, M, (nw, nh), flags=cv2.INTER_LINEAR), np.uint8)
+    val = cv2.warpAffine(np.asarray(valid, np.uint8), M, (nw, nh), flags=cv2.INTER_NEAREST) > 0
+    return img, val, np.asarray(M, float)
+
+
+def _second_peak(ncc: NDArray[Any], ix: int, iy: int, radius_px: float) -> float:
+    """The best correlation more than ``radius_px`` from the peak at (ix, iy)."""
+    r = int(math.ceil(radius_px))
+    masked = ncc.copy()
+    masked[max(0, iy - r) : iy + r + 1, max(0, ix - r) : ix + r + 1] = -1.0
+    return float(masked.max()) if masked.size else -1.0
+
+
+def _wrap_deg(a: float) -> float:
+    return (a + 180.0) % 360.0 - 180.0
+
+
+__all__ = [
+    "AGREE_CHI2",
+    "LocalMosaic",
+    "Strip",
+    "StripConf",
+    "StripCounts",
+    "StripMatch",
+    "StripMatcher",
+    "StripEvidence",
+    "StripFixConf",
+    "StripTracker",
+    "check_conf",
+]
