@@ -43,7 +43,8 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 
 NAIP = "naip_multitemporal/m_4709963_se_14_1_{}.tif"
-NAIP_YEARS = {"2012": "20120731", "2014": "20140720", "2016": "20160816", "2018": "20180716"}
+NAIP_YEARS = {"2009": "20090818", "2010": "20100629", "2012": "20120731", "2014": "20140720", "2015": "20150926",
+              "2016": "20160816", "2017": "20170827", "2018": "20180716", "2019": "20190904", "2020": "20200831"}
 NAIP_SCALE = 0.2  # 5 m/px -> 1 m/px, as the independent NAIP flight was rendered
 AUTZEN = "autzen/autzen_ortho_epsg2994.tif"
 WRONG_FLOOR_M, SIGMA_K = 15.0, 3.0
@@ -112,10 +113,13 @@ def canopy(ctx: Ctx) -> Path:
     return out
 
 
+def naip_year(year: str) -> Callable[[Ctx], Path]:
+    return lambda c: naip_ul(c, year)
+
+
 PACKS: dict[str, tuple[str, Callable[[Ctx], Path]]] = {
     "autzen": ("Autzen ortho (0.3 m)", lambda c: c.shared / AUTZEN),
-    "naip2014": ("NAIP 2014 at 1 m/px", lambda c: naip_ul(c, "2014")),
-    "naip2016": ("NAIP 2016 at 1 m/px", lambda c: naip_ul(c, "2016")),
+    **{f"naip{y}": (f"NAIP {y} at 1 m/px", naip_year(y)) for y in NAIP_YEARS},
     "naip2014-holes": ("NAIP 2014 at 1 m/px, 15 % holes", naip_holes),
     "canopy": ("generated canopy (0.5 m)", canopy),
 }

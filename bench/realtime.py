@@ -53,6 +53,7 @@ PROFILE = [
     ("vpr.screen", "VPR", "coarse correlation screen"),
     ("vpr.verify", "VPR", "spatial verification"),
     ("vpr.register", "VPR", "sub-tile registration"),
+    ("vpr.strip", "VPR", "strip: mosaic upkeep every keyframe, a match every few seconds"),
     ("vpr_query", "VPR", "keyframe query, all of it"),
     ("vpr_latency", "VPR", "keyframe submitted to result ready"),
     ("replay_wait", "frame", "replay waiting for room in the VPR queue (not in live runs)"),
@@ -157,6 +158,10 @@ def table(r: dict[str, Any], label: str) -> str:
               f"late frames {c['late_frames']}, VIO resets {c['vio_resets']}; load average "
               f"{'/'.join(f'{x:.2f}' for x in r['load'][0])} before, "
               f"{'/'.join(f'{x:.2f}' for x in r['load'][1])} after"]
+    st = c.get("strip") or {}
+    if st.get("matches"):
+        lines.append(f"strip matching (VPR thread): {st['matches']} matches ({st['full_searches']} over every yaw, "
+                     f"{st['accepted']} accepted), CPU ms per match p50 {st['cpu_ms_p50']}, max {st['cpu_ms_max']}")
     return "\n".join(lines)
 
 

@@ -24,7 +24,7 @@ BENCH = Path(__file__).resolve().parent
 REPO = BENCH.parent
 DOC = REPO / "docs" / "benchmarks.md"
 # Order: cheap, foundational figures first; the end-to-end table last.
-ORDER = ["tiling", "simulate", "vpr", "vpr_real", "registration", "vio", "table2", "integrity", "table1"]
+ORDER = ["tiling", "simulate", "vpr", "vpr_real", "registration", "vio", "table2", "integrity", "strip", "table1"]
 HEADER = """# Benchmarks
 
 Written by `make bench` (`python bench/run_all.py`): do not edit by hand. Each section is one script's own

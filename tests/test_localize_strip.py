@@ -12,7 +12,15 @@ import pytest
 
 from mapbuild import build
 from runtime.localize.fusion import Fusion, FusionConf
-from runtime.localize.strip import LocalMosaic, StripConf, StripEvidence, StripFixConf, StripMatcher, check_conf
+from runtime.localize.strip import (
+    LocalMosaic,
+    StripConf,
+    StripEvidence,
+    StripFixConf,
+    StripMatch,
+    StripMatcher,
+    check_conf,
+)
 from runtime.pack import MapPack
 from runtime.types import FixStatus
 from tests.test_vpr_verify import NAIP, TILE, _view
@@ -175,3 +183,29 @@ def test_unusable_strip_settings_are_refused_by_name(field: str, value: float) -
 
     with pytest.raises(ConfigError, match=f"pipeline.strip.{field}"):
         check_conf(replace(StripConf(), **{field: value}))
+
+
+def test_strips_csv_holds_every_match_and_nothing_without_an_output(tmp_path: Path) -> None:
+    from runtime.localize.recorders import STRIPS_CSV, StripLog
+
+    def match(k: int, accepted: bool) -> StripMatch:
+        return StripMatch(t_ns=10**9 * k, p_odom=np.array([3.0 * k, -1.0]), en_map=np.array([5e5 + k, 5.2e6]),
+                          cov=np.diag([4.0, 9.0]), yaw_map_odom=math.radians(-30.0), peak=0.3, runner_up=0.2,
+                          accepted=accepted, n_yaws=120, full_search=True, track_m=200.0, cpu_s=1.5,
+                          travel_m=40.0 * k)
+
+    log = StripLog(tmp_path)
+    assert not (tmp_path / STRIPS_CSV).exists()  # no match, no file
+    for k, acc in ((1, False), (2, True)):
+        log.add(match(k, acc))
+    log.close()
+    rows = np.atleast_1d(np.genfromtxt(tmp_path / STRIPS_CSV, delimiter=",", names=True))
+    assert len(rows) == 2
+    assert rows["accepted"].tolist() == [0, 1]
+    assert rows["std_n"][1] == pytest.approx(3.0)
+    assert rows["yaw_map_odom_deg"][0] == pytest.approx(-30.0)
+    assert rows["travel_m"].tolist() == [40.0, 80.0]
+    nowhere = StripLog(None)
+    nowhere.add(match(3, True))
+    nowhere.close()
+    assert nowhere.errors == 0 and sorted(p.name for p in tmp_path.iterdir()) == [STRIPS_CSV]

@@ -10,13 +10,15 @@ spectrum, generalised to a mosaic of any shape and to a search over the one abso
 (yaw, translation), which places the newest keyframe; the VIO's drift over the window is the error budget.
 
 Integrity: a match is *accepted* only when its peak beats the best peak of every distinct hypothesis (another
-place, or a yaw more than ``distinct_steps`` steps away) by ``min_ratio``. That margin is what a wrong match
-does not reach: measured on the independent NAIP flight (2012 at dusk) matched against a mirrored copy of the
-2014 map (the same statistics, no true place), the ratio stayed at 1.00-1.08 on every window, while against
-the real 2014 map it was 1.16-2.4 (all within 7 m, yaw within 3 deg). The margin is calibrated only with the
-full yaw search (``yaw_range_deg`` 180: every distinct yaw competes), so that search is what runs until the
-fusion has a trusted alignment; with one, the search narrows to ``aligned_range_deg`` around its yaw and the
-fusion's innovation gate judges the result.
+place, or a yaw more than ``distinct_steps`` steps away) by ``min_ratio``, and one accepted match is not a
+fix: :class:`StripEvidence` wants a second on mostly new ground that agrees with it. Measured by
+``bench/strip.py`` on the independent NAIP flight (2012 at dusk) against maps of 2010, 2014, 2016 and 2020 and
+on flights simulated over other years, each also against a mirror image of its map (the same fields and
+statistics, no true place): right matches reached ratios of 1.8-4.5 once the window held the ground flown
+after take-off, wrong ones and the mirrored maps' at most 1.35, and the wrong ones never agreed with each
+other. The margin is calibrated only with the full yaw search (``yaw_range_deg`` 180: every distinct yaw
+competes), so that search is what runs until the fusion has a trusted alignment; with one, the search narrows
+to ``aligned_range_deg`` around its yaw and the fusion's innovation gate judges the result.
 
 Memory: at most ``max_keyframes`` views of ``view_px``-square at ``m_per_px`` (64 x 113 x 113 x 3 bytes, about
 2.5 MB at the defaults over a 70 m-high 90-degree lens) and the map's spectrum at ``m_per_px`` (three complex
@@ -52,10 +54,11 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class StripConf:
-    """Chosen on real imagery (the independent NAIP flight, 2012 at dusk, against the 2014 map and a mirrored
-    copy of it; ``bench/strip.py``), not on generated maps: at 2 m/px and 3-degree yaw steps every window from
-    150 m of track on put the newest keyframe within 7 m and the yaw within 3 deg; at 3-4 m/px windows
-    shorter than 300-400 m matched a wrong place."""
+    """Chosen on real imagery (``bench/strip.py``: the independent NAIP flight, 2012 at dusk, against maps of
+    four other years and mirrored copies of them; flights simulated over two more years), not on generated
+    maps: at 2 m/px and 3-degree yaw steps windows from 150 m of track on put the newest keyframe within 8 m
+    and the yaw within 3 deg once they held ground flown after take-off (150 m windows were no earlier right
+    than 200 m ones, and less precise); at 3-4 m/px windows shorter than 300-400 m matched a wrong place."""
 
     enabled: bool = True
     m_per_px: float = 2.0  # mosaic and map resolution
@@ -66,7 +69,9 @@ class StripConf:
     step_deg: float = 3.0  # yaw step of the search
     yaw_range_deg: float = 180.0  # +- searched without a trusted alignment (180: every yaw)
     aligned_range_deg: float = 6.0  # +- searched around a trusted alignment's yaw
-    min_ratio: float = 1.15  # accepted when the peak beats every distinct hypothesis by this factor
+    min_ratio: float = 1.5  # accepted when the peak beats every distinct hypothesis by this factor (over the
+    # mirrored maps of bench/strip.py wrong matches reached 1.35; right ones 1.8-4.5 once the window holds
+    # the ground flown after take-off)
     distinct_steps: float = 2.5  # yaws further apart than this many steps are distinct hypotheses
     exclusion_m: float = 30.0  # peaks further apart than this are distinct places
     blur_px: float = 1.0  # Gaussian sigma before the gradients (mosaic pixels)
@@ -160,13 +165,18 @@ class StripMatch:
 @dataclass(frozen=True)
 class StripFixConf:
     """When accepted strip matches anchor the fusion (:class:`StripEvidence`). Two accepted matches whose
-    windows see different ground (their newest keyframes ``separation_m`` apart in the odometry: the strip
-    window) must place each other inside the gate of their combined errors, with no accepted match between
-    or after them disagreeing. A wrong match recurs on the same ground (consecutive windows share most of it)
-    but not on new ground, where it would have to hit the same wrong pose by chance."""
+    windows see mostly different ground (their newest keyframes ``separation_m`` of track apart, half of that
+    in a straight line) must place each other inside the gate of their combined errors, with no accepted match
+    between or after them disagreeing. A wrong match recurs on the same ground (consecutive windows share most
+    of it) but not on new ground, where it would have to hit the same wrong pose by chance.
+
+    ``separation_m`` chosen on real imagery (``bench/strip.py``'s rule table: the independent NAIP flight
+    against maps of four other years, flights simulated over two more, each also over a mirrored map): at 120
+    m every pair confirmed right (errors 0.7-4.3 m) and no mirrored map confirmed at any separation from 80 m;
+    at 200 m (windows sharing no ground) the first fix came 12 s later on every independent pair."""
 
     enabled: bool = True
-    separation_m: float = 200.0  # the strip window (StripConf.window_m): the two windows share no ground
+    separation_m: float = 120.0  # of track: two 200 m windows share at most 80 m of ground
     yaw_sigma_deg: float = 2.0  # of one match (measured within 3 deg at 3-deg steps)
     agree_yaw_deg: float = 6.0  # two steps of the search
     gate_chi2: float = 9.21  # chi-square(2) 99 %
