@@ -247,6 +247,8 @@ def rows() -> list[Row]:
             GEN_FIELDS),
         Row("gen-canopy", "generated", PACKS["canopy"][0], "simulated over the same canopy", "canopy",
             generated("canopy", canopy, "canopy")),
+        Row("gen-canopy-nocompass", "generated", PACKS["canopy"][0], "gen-canopy, heading0 removed", "canopy",
+            derived(generated("canopy", canopy, "canopy"), "nocompass", None)),
         Row("gen-town", "generated", PACKS["autzen"][0], "simulated over the Autzen ortho", "autzen",
             generated("fields", lambda c: c.shared / AUTZEN, "town"), quick=True),
         Row("gen-dusk", "generated", PACKS["naip2014"][0], f"simulated over {n18}, dusk", "naip2014",

@@ -15,7 +15,7 @@ is replayed offline for several separations: when it would have confirmed, and w
 Flights: the independent ``naip2012_dusk`` (another renderer, 2012 at dusk) and flights of bench/table2.py's
 hard set (consumer IMU, distorted 20 Hz camera, wind) simulated over other years. Packs, flights and runs
 are cached under ``--work`` (default ``build/bench-integrity``, shared with bench/integrity.py).
-Targets (#28): first fix < 60 s on every pair, error after the fix <= 5 m, never confidently wrong;
+Targets: first fix < 60 s on every pair, error after the fix <= 5 m, never confidently wrong;
 without a compass the same within 90 s.
 """
 
@@ -301,7 +301,7 @@ def rule_table(results: list[dict[str, Any]]) -> str:
 
 
 def title() -> str:
-    return ("Cross-year localization (#28): kidnapped `foundloc run`, default configuration (`full`; strip matching "
+    return ("Cross-year localization: kidnapped `foundloc run`, default configuration (`full`; strip matching "
             "on), VPR inline (`--sync-vpr`); the paper's baselines replay the full run's VIO poses. Maps: NAIP "
             "at 1 m/px (5 m/px surveys scaled about the upper-left corner), one year; flights over another year. "
             "What the strip defaults were chosen on: the survey and rule tables below (real NAIP imagery of "

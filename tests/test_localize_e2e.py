@@ -99,6 +99,29 @@ def test_end_to_end_kidnapped_start(world: dict[str, Path], full_run: Path) -> N
     assert len(tum) == n and all(len(line.split()) == 8 for line in tum)
 
 
+def test_strip_matches_are_recorded_and_the_accepted_ones_are_right(world: dict[str, Path], full_run: Path) -> None:
+    """A 600 m flight has strips to match: every match is in strips.csv and counted in run.json; an accepted
+    match places its keyframe within 3 sigma of the truth (the strip is the evidence a fix may rest on)."""
+    from runtime.commands.eval import truth_in_pack
+    from runtime.eval.metrics import interpolate_truth
+    from runtime.localize.recorders import STRIPS_CSV
+    from runtime.pack import MapPack
+
+    doc = json.loads((full_run / "run.json").read_text())
+    counts = doc["counts"]["strip"]
+    assert counts["matches"] >= 3  # one every 40 m of track from 150 m on
+    rows = np.atleast_1d(np.genfromtxt(full_run / STRIPS_CSV, delimiter=",", names=True))
+    assert len(rows) == counts["matches"] and int(rows["accepted"].sum()) == counts["accepted"]
+    assert np.all(np.diff(rows["travel_m"]) > 0) and np.all(rows["track_m"] >= 150.0)
+    acc = rows[rows["accepted"] == 1]
+    assert len(acc) >= 1
+    t_truth, en_truth, _ = truth_in_pack(world["flight"], MapPack.open(world["pack"], verify=False))
+    truth = interpolate_truth(acc["timestamp_ns"].astype(np.int64), t_truth, en_truth)
+    err = np.hypot(acc["easting"] - truth[:, 0], acc["northing"] - truth[:, 1])
+    sigma = np.hypot(acc["std_e"], acc["std_n"])
+    assert np.all(err <= 3.0 * sigma), (err, sigma)
+
+
 def test_retrievals_replay_by_id_and_by_position(world: dict[str, Path], full_run: Path) -> None:
     from runtime.pack import MapPack
 

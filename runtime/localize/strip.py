@@ -69,9 +69,7 @@ class StripConf:
     step_deg: float = 3.0  # yaw step of the search
     yaw_range_deg: float = 180.0  # +- searched without a trusted alignment (180: every yaw)
     aligned_range_deg: float = 6.0  # +- searched around a trusted alignment's yaw
-    min_ratio: float = 1.5  # accepted when the peak beats every distinct hypothesis by this factor (over the
-    # mirrored maps of bench/strip.py wrong matches reached 1.35; right ones 1.8-4.5 once the window holds
-    # the ground flown after take-off)
+    min_ratio: float = 1.5  # accepted when the peak beats every distinct hypothesis by this (wrong ones: <= 1.35)
     distinct_steps: float = 2.5  # yaws further apart than this many steps are distinct hypotheses
     exclusion_m: float = 30.0  # peaks further apart than this are distinct places
     blur_px: float = 1.0  # Gaussian sigma before the gradients (mosaic pixels)
