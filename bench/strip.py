@@ -139,7 +139,8 @@ def strip_matches(out: Path, flight: Path, pack: Path, truth: bool = True) -> li
                     "std_m": float(r["std_e"]), "yaw_deg": float(r["yaw_map_odom_deg"]),
                     "ratio": float(r["peak"] / max(r["runner_up"], 1e-9)), "accepted": bool(r["accepted"]),
                     "err_m": err, "cpu_ms": float(r["cpu_ms"]), "full_search": bool(r["full_search"]),
-                    "p_odom": [float(r["odom_x"]), float(r["odom_y"])], "travel_m": float(r["travel_m"])})
+                    "p_odom": [float(r["odom_x"]), float(r["odom_y"])], "travel_m": float(r["travel_m"]),
+                    "scale": float(r["scale"]) if "scale" in (rows.dtype.names or ()) else float("nan")})
     return res
 
 
@@ -232,11 +233,12 @@ def fmt(x: Any, f: str = ".1f") -> str:
 
 def main_table(results: list[dict[str, Any]]) -> str:
     head = ["| pair | map | flight | kind | method | first fix s | mean / max err aligned m | aligned % (from fix) "
-            "| confidently wrong s | strip matches (accepted, wrong accepted) | CPU ms per full search p50 |",
-            "|---|---|---|---|---|---:|---:|---:|---:|---:|---:|"]
+            "| confidently wrong s | strip matches (accepted, wrong accepted) | CPU ms per full search p50 | "
+            "scale check of accepted matches |",
+            "|---|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|"]
     for r in results:
         if "error" in r:
-            head.append(f"| {r['pair']} | | | | failed: {r['error'][:150]} | | | | | | |")
+            head.append(f"| {r['pair']} | | | | failed: {r['error'][:150]} | | | | | | | |")
             continue
         for meth, d in r["methods"].items():
             m, st = d["metrics"], d["strips"]
@@ -248,8 +250,14 @@ def main_table(results: list[dict[str, Any]]) -> str:
                 f"{fmt(m['time_to_first_fix_s'])} | {fmt(m['mean_error_aligned_m'], '.2f')} / "
                 f"{fmt(m['max_error_aligned_m'], '.2f')} | {ib.pct(m['fraction_aligned'])} "
                 f"({ib.pct(m['fraction_aligned_after_fix'])}) | {m['confidently_wrong_s']:.1f} | "
-                f"{len(st)} ({len(acc)}, {len(wrong)}) | {fmt(float(np.median(cpu)) if cpu else None, '.0f')} |")
+                f"{len(st)} ({len(acc)}, {len(wrong)}) | {fmt(float(np.median(cpu)) if cpu else None, '.0f')} | "
+                f"{scales(acc)} |")
     return "\n".join(head)
+
+
+def scales(matches: list[dict[str, Any]]) -> str:
+    sc = [m["scale"] for m in matches if np.isfinite(m.get("scale", float("nan")))]
+    return "-" if not sc else f"{min(sc):.3f}" if min(sc) == max(sc) else f"{min(sc):.3f}-{max(sc):.3f}"
 
 
 def survey_table(results: list[dict[str, Any]]) -> str:

@@ -68,13 +68,14 @@ def _track(pack: MapPack) -> np.ndarray:
     return np.array(legs)
 
 
-def _strip(raster: tuple, track: np.ndarray, yaw_deg: float) -> LocalMosaic:
-    """The 2020 views along ``track`` in an odometry frame whose map yaw is ``yaw_deg`` (q = R(yaw) p + q0)."""
+def _strip(raster: tuple, track: np.ndarray, yaw_deg: float, odom_scale: float = 1.0) -> LocalMosaic:
+    """The 2020 views along ``track`` in an odometry frame whose map yaw is ``yaw_deg`` (q = R(yaw) p + q0),
+    its distances ``odom_scale`` times the true ones (a VIO scale error)."""
     th = math.radians(yaw_deg)
     R = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
     mosaic = LocalMosaic(CONF)
     for k, q in enumerate(track):
-        p = R.T @ (q - track[0]) + [500.0, -300.0]
+        p = odom_scale * (R.T @ (q - track[0])) + [500.0, -300.0]
         img = _view(raster, float(q[0]), float(q[1]), -yaw_deg)  # image-up along the odometry's +y
         small = cv2.resize(img, (60, 60), interpolation=cv2.INTER_AREA)
         mosaic.add(k, np.r_[p, 70.0], small, np.ones((60, 60), bool))
@@ -93,6 +94,18 @@ def test_a_strip_of_another_year_finds_its_place_and_yaw_over_every_yaw(
     assert abs((math.degrees(m.yaw_map_odom) - yaw_deg + 180) % 360 - 180) <= 1.5 * CONF.step_deg
     assert float(np.linalg.norm(m.en_map - track[-1])) < 3 * MPP
     assert m.accepted and m.ratio >= CONF.min_ratio
+
+
+@pytest.mark.parametrize("odom_scale", [1.0, 1 / 1.03])
+def test_the_scale_check_measures_the_odometry_scale(packs: dict, raster_2020: tuple, odom_scale: float) -> None:
+    """Odometry distances 3 % short stretch the mosaic's layout: the scale check finds the scale that undoes
+    it (map metres per odometry metre), and the place stays right."""
+    track = _track(packs["true"])
+    strip = _strip(raster_2020, track, 37.0, odom_scale).render()
+    m = StripMatcher(packs["true"], CONF).match(strip)
+    assert m is not None and m.accepted
+    assert m.scale == pytest.approx(1.0 / odom_scale, abs=0.005)
+    assert float(np.linalg.norm(m.en_map - track[-1])) < 3 * MPP
 
 
 def test_a_strip_over_a_map_of_somewhere_else_is_not_accepted(packs: dict, raster_2020: tuple) -> None:

@@ -74,6 +74,7 @@ class StripConf:
     exclusion_m: float = 30.0  # peaks further apart than this are distinct places
     blur_px: float = 1.0  # Gaussian sigma before the gradients (mosaic pixels)
     sigma_px: float = 1.5  # std per axis of an accepted match's position (mosaic pixels; measured 1-3.5 px)
+    scale_step: float = 0.03  # the scale check: scales 1 +- this tried at the best yaw (0: none)
     max_keyframes: int = 64  # memory bound of the mosaic
     max_map_mpx: float = 6.0  # the padded map spectrum's size limit (megapixels at m_per_px)
 
@@ -100,6 +101,8 @@ def check_conf(conf: StripConf, where: str = "pipeline.strip") -> None:
             raise ConfigError(f"{where}.{name}", f"must be a finite number >= 0, got {v}")
     if not (0 < conf.yaw_range_deg <= 180):
         raise ConfigError(f"{where}.yaw_range_deg", f"must be in (0, 180], got {conf.yaw_range_deg}")
+    if not (0 <= conf.scale_step < 0.5):
+        raise ConfigError(f"{where}.scale_step", f"must be in [0, 0.5), got {conf.scale_step}")
     if conf.max_keyframes < 2:
         raise ConfigError(f"{where}.max_keyframes", f"too small: {conf.max_keyframes} (at least 2)")
 
@@ -142,6 +145,7 @@ class StripMatch:
     track_m: float
     cpu_s: float
     travel_m: float = 0.0  # odometry track from the odometry frame's start to the newest keyframe
+    scale: float = 1.0  # map metres per odometry metre that correlated best (the VIO's scale, checked)
 
     @property
     def ratio(self) -> float:
@@ -157,6 +161,7 @@ class StripMatch:
             "full_search": self.full_search,
             "track_m": round(self.track_m, 1),
             "cpu_ms": round(1e3 * self.cpu_s, 1),
+            "scale": self.scale,
         }
 
 
@@ -343,7 +348,6 @@ class StripMatcher:
     def match(self, strip: Strip, yaw_deg: float | None = None, range_deg: float | None = None) -> StripMatch | None:
         """The strip's best map pose over the yaws ``yaw_deg +- range_deg`` (default: every yaw); None when the
         map is too large for the matcher or the strip too small to correlate."""
-        from runtime.vpr.verify import orientation_field
 
         c0 = time.thread_time()
         c = self.conf
@@ -359,23 +363,19 @@ class StripMatcher:
         px_new = strip.odom_to_px(strip.p_odom)
         peaks: list[tuple[float, float, F64, float]] = []  # (peak, yaw, newest keyframe's padded map px, 2nd)
         for yaw in yaws:
-            img, val, M = _rotated(strip.image, strip.valid, float(yaw))
-            f, m = orientation_field(img, val, c.blur_px)
-            ncc = spec.ncc(f, m)
-            iy, ix = np.unravel_index(int(np.argmax(ncc)), ncc.shape)
-            at = M[:, :2] @ px_new + M[:, 2] + np.array([ix, iy], float)
-            second = _second_peak(ncc, int(ix), int(iy), c.exclusion_m / c.m_per_px)
-            peaks.append((float(ncc[iy, ix]), float(yaw), at, second))
+            peak, at, ncc, (ix, iy) = self._place(spec, strip, px_new, float(yaw), 1.0)
+            peaks.append((peak, float(yaw), at, _second_peak(ncc, ix, iy, c.exclusion_m / c.m_per_px)))
         if not peaks:
             return None
         best = max(peaks, key=lambda p: p[0])
         runner = best[3]
-        for s, yaw, at, _ in peaks:
+        for sc, yaw, at, _ in peaks:
             far = float(np.linalg.norm(at - best[2])) * c.m_per_px > c.exclusion_m
             if far or abs(_wrap_deg(yaw - best[1])) > c.distinct_steps * c.step_deg:
-                runner = max(runner, s)
+                runner = max(runner, sc)
+        scale = self._scale_check(spec, strip, px_new, best[0], best[1])
         en = spec.ref.px_to_en(best[2] - spec.pad)[0]
-        ratio = best[0] / runner if runner > 0 else math.inf
+        ratio = best[0] / runner if runner > 0 else math.inf  # of the search's own peaks: what was calibrated
         sigma = c.sigma_px * c.m_per_px
         return StripMatch(
             strip.t_ns,
@@ -390,7 +390,33 @@ class StripMatcher:
             rng >= 180.0,
             strip.track_m,
             time.thread_time() - c0,
+            scale=scale,
         )
+
+    def _place(self, spec: Any, strip: Strip, px_new: F64, yaw: float, scale: float) -> tuple[float, F64, Any, Any]:
+        """The best placement of the strip turned by ``yaw`` and scaled by ``scale``: its peak, the newest
+        keyframe's padded map pixel there, the correlation surface and the peak's cell."""
+        from runtime.vpr.verify import orientation_field
+
+        img, val, M = _rotated(strip.image, strip.valid, yaw, scale)
+        f, m = orientation_field(img, val, self.conf.blur_px)
+        ncc = spec.ncc(f, m)
+        iy, ix = np.unravel_index(int(np.argmax(ncc)), ncc.shape)
+        at = M[:, :2] @ px_new + M[:, 2] + np.array([ix, iy], float)
+        return float(ncc[iy, ix]), at, ncc, (int(ix), int(iy))
+
+    def _scale_check(self, spec: Any, strip: Strip, px_new: F64, peak: float, yaw: float) -> float:
+        """The scale (map metres per odometry metre) among ``1 +- scale_step`` that correlates best at the best
+        yaw. It checks the mosaic's layout (the VIO) against its content (the orthorectified views); the
+        position stays the scale-1 one, which the VIO's measured scale supports (module docstring)."""
+        c = self.conf
+        best = (peak, 1.0)
+        if c.scale_step > 0:
+            for s in (1.0 - c.scale_step, 1.0 + c.scale_step):
+                p = self._place(spec, strip, px_new, yaw, s)[0]
+                if p > best[0]:
+                    best = (p, s)
+        return best[1]
 
     def _spectrum(self, strip: Strip) -> Any:
         """The map's orientation-field spectrum, padded by half the strip's diagonal (a turned strip fits in its
@@ -524,12 +550,13 @@ class StripTracker:
         )
 
 
-def _rotated(image: U8, valid: Mask, yaw_deg: float) -> tuple[U8, Mask, F64]:
+def _rotated(image: U8, valid: Mask, yaw_deg: float, scale: float = 1.0) -> tuple[U8, Mask, F64]:
     """The odometry-frame mosaic turned into the map frame by ``yaw_deg`` (counter-clockwise: north-up images
-    turn as the ENU plane does), on a canvas holding all of it; and the 2x3 pixel map of that turn."""
+    turn as the ENU plane does) and scaled by ``scale``, on a canvas holding all of it; and the 2x3 pixel map
+    of that turn."""
     h, w = valid.shape
     c = ((w - 1) / 2.0, (h - 1) / 2.0)
-    M = cv2.getRotationMatrix2D(c, yaw_deg, 1.0)
+    M = cv2.getRotationMatrix2D(c, yaw_deg, scale)
     cs, sn = abs(M[0, 0]), abs(M[0, 1])
     nw, nh = int(h * sn + w * cs) + 2, int(h * cs + w * sn) + 2
     M[0, 2] += (nw - 1) / 2.0 - c[0]
