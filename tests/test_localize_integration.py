@@ -258,6 +258,47 @@ def test_without_a_compass_the_screen_finds_the_heading(world: dict[str, Path], 
     assert doc["counts"]["heading_sources"].get("registration", 0) >= 2
 
 
+def test_keyframe_queries_use_the_vertical_height(world: dict[str, Path], kidnapped: tuple[Path, Any],
+                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    """The rangefinder measures along the body's -z axis; a keyframe is orthorectified with the height above
+    the ground, ``range * cos(tilt)`` with the VIO's attitude, not the slant range: against the true height
+    (flat ground at z = 0) it is closer than the raw range on a flight that leans into its drag and turns."""
+    from runtime.flight import Flight
+    from runtime.frames import quat_wxyz_to_R
+    from runtime.localize import pipeline as pl
+
+    jobs: list[Any] = []
+    real = pl.make_query
+
+    def recording(pack: Any, fl: Any, conf: Any) -> Any:
+        q = real(pack, fl, conf)
+
+        def query(job: Any) -> Any:
+            jobs.append(job)
+            return q(job)
+
+        return query
+
+    monkeypatch.setattr(pl, "make_query", recording)
+    odo = pl.RecordedOdometry(kidnapped[0] / "odometry.npz")
+    pl.run(pl.PipelineConf(sync_vpr=True, registration=False), pl.RunInputs(world["pack_a"], world["flight"],
+           world["dir"] / "height"), odometry=odo)
+    fl = Flight.open(world["flight"])
+    gt, rng = fl.groundtruth, fl.range
+    assert gt is not None and rng is not None and len(jobs) >= 5
+    height, slant, tilt = [], [], []
+    for job in jobs:
+        i = int(np.argmin(np.abs(gt.t_ns - job.t_ns)))
+        j = int(np.argmin(np.abs(rng.t_ns - job.t_ns)))
+        R = quat_wxyz_to_R(gt.q_wxyz[i])
+        tilt.append(math.degrees(math.acos(R[2, 2])))
+        height.append(abs(job.agl_m - gt.p_enu[i, 2]))
+        slant.append(abs(float(rng.values[j]) - gt.p_enu[i, 2]))
+    assert float(np.median(tilt)) > 4.0  # the flight leans: slant and vertical differ by > 0.15 m at 60 m
+    assert float(np.median(height)) < 0.5 * float(np.median(slant))
+    assert max(height) < 0.5  # the range noise (5 cm) and the VIO's tilt error, never the lean
+
+
 def test_registration_yaw_sign_convention() -> None:
     from runtime.frames import rot_z
     from runtime.localize.fusion import HeadingSource

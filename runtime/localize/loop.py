@@ -44,7 +44,7 @@ from runtime.localize.query import (
     search_prior,
 )
 from runtime.localize.recorders import OdometryLog, RetrievalLog, StripLog, Timer, TruthLog
-from runtime.localize.sensors import Nearest
+from runtime.localize.sensors import Nearest, height_from_range
 from runtime.localize.strip import AGREE_CHI2 as STRIP_AGREE_CHI2
 from runtime.localize.strip import StripCounts
 from runtime.localize.vio_ip import initial_pose_from_truth, ip_alignment
@@ -402,8 +402,8 @@ class FrameLoop:
     def _job(self, f: Pending, fusion: Fusion) -> QueryJob:
         """The keyframe's query: its attitude, height (range finder, else the VIO's) and the fusion's heading."""
         T = f.T_odom_body
-        agl = self.range.value(f.t_ns)
-        agl = agl if agl is not None else f.agl_vio
+        rng = self.range.value(f.t_ns)
+        agl = height_from_range(rng, T[:3, :3]) if rng is not None else f.agl_vio
         yaw_mb, source = fusion.query_heading(math.atan2(T[1, 0], T[0, 0]), registration=self.conf.registration_heading)
         return QueryJob(f.t_ns, f.index, f.image, T[:3, :3].copy(), f.p_odom, agl, yaw_mb, self.heading.value(f.t_ns),
                         source if source is not None else HeadingSource.ALIGNMENT, search_prior(fusion),

@@ -5,6 +5,20 @@ from __future__ import annotations
 import bisect
 from collections import deque
 
+import numpy as np
+from numpy.typing import NDArray
+
+# Beyond this tilt (60 degrees) the beam's footprint is too far from the image centre for a flat-ground height.
+MIN_COS_TILT = 0.5
+
+
+def height_from_range(range_m: float, R_odom_body: NDArray[np.float64]) -> float:
+    """The height above flat ground from the rangefinder's slant range along the body's -z axis: ``range *
+    cos(tilt)``, with ``cos(tilt) = R[2, 2]`` in a gravity-aligned frame (the VIO back end's range model).
+    Orthorectification needs the vertical height: the slant range is 1-4 % longer at a multirotor's usual
+    5-15 degree lean, and rescales every view by as much."""
+    return float(range_m) * float(np.clip(R_odom_body[2, 2], MIN_COS_TILT, 1.0))
+
 
 class Nearest:
     """The latest samples of a scalar sensor (range, compass) and the value nearest a frame's time: the
