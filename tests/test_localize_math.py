@@ -213,3 +213,30 @@ def test_ekf_yaw_uncertainty_inflates_across_track(yaw_var: float) -> None:
     ekf = PositionEkf(np.zeros(2), np.eye(2))
     ekf.propagate(np.array([100.0, 0.0]), 0.0, yaw_var, Q_d=np.zeros((2, 2)))
     assert ekf.P[1, 1] == pytest.approx(1.0 + 1e4 * yaw_var + 1e-4)
+
+
+def _mixed_window(rng: np.random.Generator, yaw: float, t: np.ndarray) -> tuple[np.ndarray, ...]:
+    """A 400 m track seen by 16 tile-level fixes (25 m std) and 4 sub-tile fixes (3 m std)."""
+    n = 20
+    s = np.linspace(0.0, 400.0, n)
+    p = np.stack([s, 60.0 * np.sin(s / 80.0)], axis=1)
+    sd = np.full(n, 25.0)
+    sd[[4, 9, 14, 19]] = 3.0
+    q = p @ rot_z(yaw)[:2, :2].T + t + rng.standard_normal((n, 2)) * sd[:, None]
+    return p, q, sd[:, None, None] ** 2 * np.eye(2)[None]
+
+
+def test_window_alignment_weights_the_fixes_it_claims_to_rest_on() -> None:
+    """The window fit weighs each keyframe by its observation's information, as its covariance assumes: the
+    yaw errors it makes are those its std states (NEES about 1), where an equal-weight fit of the same windows,
+    pulled by the tile-level fixes, is several of its std off."""
+    rng = np.random.default_rng(11)
+    yaw, t = math.radians(-12.0), np.array([500.0, -300.0])
+    nees = []
+    for _ in range(200):
+        p, q, C = _mixed_window(rng, yaw, t)
+        al = align_window(p, q, C, STRIDE, AlignConf(inlier_strides=5.0))
+        assert al is not None
+        nees.append((al.yaw - yaw) ** 2 / al.cov[0, 0])
+    assert 0.6 < float(np.mean(nees)) < 1.6
+

@@ -7,6 +7,8 @@ least-squares problem
 
     min_{psi, t}  sum_i  w_i || q_i - R_z(psi) p_i - t ||^2          (p_i: odom xy, q_i: map EN)
 
+with ``w_i`` the information of keyframe i's observation (2 / trace of its covariance: a registration or
+strip fix weighs about a hundred tile-level ones, as the fit's covariance assumes) times its Huber weight,
 has the closed form (weighted 2-D Procrustes on centred points p~, q~)
 
     psi = atan2( sum w_i (p~_i x q~_i),  sum w_i (p~_i . q~_i) ),    t = q_bar - R_z(psi) p_bar.
@@ -162,8 +164,12 @@ def align_window(
     inl = best[4]
     if inl.sum() < 2:
         return None
-    yaw, t = procrustes_yaw(p[inl], q[inl])
-    yaw, t, inl, w = _irls(p, q, yaw, t, thr, conf.huber_strides * stride_m)
+    # Weighted by the observations' information, as fit_covariance assumes: a tile-level fix (tens of metres)
+    # must not pull the fit as hard as a registration or strip fix (a few metres) while the covariance says
+    # the fit rests on the latter.
+    info = 2.0 / np.maximum(np.trace(C, axis1=1, axis2=2), 1e-9)
+    yaw, t = procrustes_yaw(p[inl], q[inl], info[inl])
+    yaw, t, inl, w = _irls(p, q, yaw, t, thr, conf.huber_strides * stride_m, info)
     if inl.sum() < 2:
         return None
     R = np.array([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
@@ -195,9 +201,10 @@ def _pairs(p: F64, conf: AlignConf) -> list[tuple[int, int]]:
 
 
 def _irls(
-    p: F64, q: F64, yaw: float, t: F64, thr: float, huber: float, iters: int = 5
+    p: F64, q: F64, yaw: float, t: F64, thr: float, huber: float, info: F64, iters: int = 5
 ) -> tuple[float, F64, NDArray[np.bool_], F64]:
-    """Huber-weighted re-fit; inliers re-decided from the refined transform each iteration."""
+    """Huber-weighted re-fit (on top of the observations' ``info`` weights); inliers re-decided from the refined
+    transform each iteration. Returns the Huber weights alone (``fit_covariance`` has the covariances)."""
     w = np.ones(len(p))
     inl = np.ones(len(p), bool)
     for _ in range(iters):
@@ -207,7 +214,7 @@ def _irls(
         if inl.sum() < 2:
             break
         w = np.where(r <= huber, 1.0, huber / np.maximum(r, 1e-12))
-        yaw, t = procrustes_yaw(p[inl], q[inl], w[inl])
+        yaw, t = procrustes_yaw(p[inl], q[inl], (w * info)[inl])
     return yaw, t, inl, w
 
 
