@@ -103,14 +103,22 @@ def naip_holes(ctx: Ctx) -> Path:
     return out
 
 
-def canopy(ctx: Ctx) -> Path:
-    from mapbuild.simulate.testmaps import make_canopy_map
+def canopy_map(size_m: float, seed: int) -> Callable[[Ctx], Path]:
+    def make(ctx: Ctx) -> Path:
+        from mapbuild.simulate.testmaps import make_canopy_map
 
-    out = ctx.work / "maps" / "canopy_1000m.tif"
-    if not out.exists():
-        out.parent.mkdir(parents=True, exist_ok=True)
-        make_canopy_map(out, 1000.0, 0.5, seed=3)
-    return out
+        out = ctx.work / "maps" / f"canopy_{size_m:.0f}m.tif"
+        if not out.exists():
+            out.parent.mkdir(parents=True, exist_ok=True)
+            make_canopy_map(out, size_m, 0.5, seed=seed)
+        return out
+
+    return make
+
+
+canopy = canopy_map(1000.0, 3)
+# a forest of 1.44 km^2: the size at which a flight without a compass never fixed before strip matching
+forest = canopy_map(1200.0, 7)
 
 
 def naip_year(year: str) -> Callable[[Ctx], Path]:
@@ -122,6 +130,7 @@ PACKS: dict[str, tuple[str, Callable[[Ctx], Path]]] = {
     **{f"naip{y}": (f"NAIP {y} at 1 m/px", naip_year(y)) for y in NAIP_YEARS},
     "naip2014-holes": ("NAIP 2014 at 1 m/px, 15 % holes", naip_holes),
     "canopy": ("generated canopy (0.5 m)", canopy),
+    "forest": ("generated canopy, 1.44 km² (0.5 m)", forest),
 }
 
 
@@ -249,6 +258,8 @@ def rows() -> list[Row]:
             generated("canopy", canopy, "canopy")),
         Row("gen-canopy-nocompass", "generated", PACKS["canopy"][0], "gen-canopy, heading0 removed", "canopy",
             derived(generated("canopy", canopy, "canopy"), "nocompass", None)),
+        Row("gen-forest-nocompass", "generated", PACKS["forest"][0], "simulated over the same canopy, heading0 "
+            "removed", "forest", derived(generated("canopy", forest, "forest"), "nocompass", None)),
         Row("gen-town", "generated", PACKS["autzen"][0], "simulated over the Autzen ortho", "autzen",
             generated("fields", lambda c: c.shared / AUTZEN, "town"), quick=True),
         Row("gen-dusk", "generated", PACKS["naip2014"][0], f"simulated over {n18}, dusk", "naip2014",
