@@ -5,6 +5,7 @@ stage shows a progress bar with an ETA."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -13,8 +14,11 @@ import numpy as np
 
 from mapbuild import description, distributed, overview, tiling, vocabulary
 from mapbuild.progress import progress_bar
+from runtime.errors import ConfigError
 from runtime.features.extractor import make_extractor
 from runtime.pack import MapPack
+from runtime.pack.format import MANIFEST_NAME, MAP_ACCURACY_KEY
+from runtime.pack.reader import read_manifest
 from runtime.vpr.conf import resolve_vpr
 
 
@@ -32,15 +36,39 @@ def run(
     log: object = None,
     scheduler: str | None = None,
     workers: int | None = None,
+    map_accuracy_m: float | None = None,
 ) -> Path:
     """Tile ``orthos`` into a pack at ``out``, fit the vocabulary, describe the tiles and build the index;
     on the Dask cluster at ``scheduler`` or a local one of ``workers`` processes when given. Each stage is
-    idempotent: a rerun skips what is already current."""
+    idempotent: a rerun skips what is already current. ``map_accuracy_m`` (the orthophotos' horizontal
+    accuracy, 1-sigma per axis) goes into the manifest for the runtime's reported std."""
+    if map_accuracy_m is not None:
+        check_map_accuracy(map_accuracy_m)
     say = log if callable(log) else (lambda _m: None)
     with distributed.cluster(scheduler, workers) as client:
-        return _run(
+        path = _run(
             orthos, out, preset, tile_preset, tile_overrides, vpr_overrides, from_vocab, overwrite, quiet, say, client
         )
+    if map_accuracy_m is not None:
+        declare_map_accuracy(path, map_accuracy_m)
+    return path
+
+
+def check_map_accuracy(accuracy_m: float) -> None:
+    if not (math.isfinite(accuracy_m) and accuracy_m >= 0):
+        raise ConfigError("map_accuracy_m", f"must be a distance of 0 m or more, got {accuracy_m}",
+                          hint="the orthophoto's horizontal accuracy, 1-sigma per axis (a 95 % CE of 6 m is 2.5 m)")
+
+
+def declare_map_accuracy(pack: Path, accuracy_m: float) -> None:
+    """Record the map's horizontal accuracy against the Earth (1-sigma per axis, metres) in the manifest of
+    ``pack``. It describes the map, not its content: the pack id stays."""
+    from mapbuild.pack_writer import write_json_atomic
+
+    check_map_accuracy(accuracy_m)
+    manifest = read_manifest(pack)
+    manifest[MAP_ACCURACY_KEY] = float(accuracy_m)
+    write_json_atomic(pack / MANIFEST_NAME, manifest)
 
 
 def _run(

@@ -9,6 +9,7 @@ once per session (``reliability_helpers``)."""
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -76,6 +77,28 @@ def test_fusion_owns_the_camera_gap_covariance() -> None:
             if gap.counts.updates["instant"] > before:
                 corrected_at = i
     assert corrected_at is not None
+
+
+def test_map_accuracy_is_reported_never_filtered() -> None:
+    """A map's own accuracy enters the reported covariance (and so the HPL and GPS_INPUT) in full, on every
+    row, however many fixes there are; the filter itself, and so the position, is that of a map declared
+    exact."""
+    t, truth, p_odom = _scenario(1, n_frames=700)
+    rng = np.random.default_rng(7)
+    exact, mapped = Fusion(FusionConf(), STRIDE, truth[0], 1000.0), \
+        Fusion(FusionConf(map_accuracy_m=2.5), STRIDE, truth[0], 1000.0)
+    aligned = 0
+    for i in range(len(t)):
+        a, b = exact.on_vio(int(t[i] * 1e9), p_odom[i]), mapped.on_vio(int(t[i] * 1e9), p_odom[i])
+        np.testing.assert_allclose(b.en_map, a.en_map)
+        np.testing.assert_allclose(b.cov, a.cov + 2.5**2 * np.eye(2), atol=1e-9)
+        assert a.hpl_m is not None and b.hpl_m is not None and b.hpl_m > a.hpl_m
+        aligned += a.status is FixStatus.ALIGNED
+        if i % 25 == 0 and i >= 5:
+            cand = _candidates(rng, truth[i - 5])
+            for f in (exact, mapped):
+                f.on_retrieval(int(t[i - 5] * 1e9), p_odom[i - 5], cand)
+    assert aligned > 100 and float(np.sqrt(b.cov[0, 0])) >= 2.5
 
 
 def test_query_heading_alignment_first_then_registration() -> None:
@@ -183,6 +206,30 @@ def test_frame_loop_events(world: dict[str, Path], first_run: Path, tmp_path: Pa
     in_gap = np.isin(tr.t_ns, gap)
     # the prediction's uncertainty grows through the gap (on top of the dead-reckoning std, written to 1 mm)
     assert np.all(np.diff(sd[in_gap]) >= 0) and sd[in_gap][-1] > sd[in_gap][0]
+
+
+def test_run_reports_the_packs_map_accuracy(world: dict[str, Path], first_run: Path, tmp_path: Path) -> None:
+    """A pack that declares its map's accuracy: the run records the value it used in ``run.json`` and every
+    row's std covers it; ``pipeline.fusion.map_accuracy_m`` overrides the pack's."""
+    from mapbuild.build import declare_map_accuracy
+    from runtime.output import read_trajectory
+
+    pack = tmp_path / "declared.fpack"
+    shutil.copytree(world["pack"], pack)
+    declare_map_accuracy(pack, 3.0)
+    odo = first_run / "odometry.npz"
+    for conf, want in ((None, 3.0), ({"pipeline": {"fusion": {"map_accuracy_m": 0.5}}}, 0.5)):
+        out = tmp_path / f"run-{want}"
+        extra: list[object] = []
+        if conf is not None:
+            (tmp_path / "conf.yaml").write_text(yaml.safe_dump(conf))
+            extra = ["--conf", tmp_path / "conf.yaml"]
+        res = _cli("--pack", pack, "--flight", world["flight"], "--out", out, "--odometry", odo, "--quiet", *extra)
+        assert res.exit_code == 0, res.output
+        doc = json.loads((out / "run.json").read_text())
+        assert doc["config"]["pipeline"]["fusion"]["map_accuracy_m"] == want
+        tr = read_trajectory(out / "trajectory.csv")
+        assert np.all(tr.std >= want - 1e-3)
 
 
 # --- the run configuration --------------------------------------------------------------------------------------

@@ -44,6 +44,8 @@ def brighton_pack(tmp_path_factory: pytest.TempPathFactory, brighton_ortho: Path
         "128",
         "--clusters",
         "32",
+        "--map-accuracy-m",
+        "1.5",
     ]
     res = runner.invoke(mapbuild_app, args)
     assert res.exit_code == 0, res.output
@@ -74,6 +76,19 @@ def test_manifest_records_extractor_identity(brighton_pack: Path) -> None:
     assert d["vocab_sha256"] == pack.stages["vocab"]["vocab_sha256"]
     assert pack.load("vpr/descriptors").shape == (pack.n_tiles, 32 * 128)
     assert pack.load("vpr/descriptors").dtype == np.float16
+
+
+def test_map_accuracy_declared_at_build(brighton_pack: Path, brighton_ortho: Path, tmp_path: Path) -> None:
+    """``--map-accuracy-m`` goes into the manifest, which still validates; a value no map can have is refused
+    by its option's name before anything is built."""
+    pack = MapPack.open(brighton_pack, verify=True)
+    assert pack.manifest["map_accuracy_m"] == 1.5
+    assert runner.invoke(mapbuild_app, ["validate", str(brighton_pack)]).exit_code == 0
+    shown = runner.invoke(mapbuild_app, ["inspect", str(brighton_pack)])
+    assert shown.exit_code == 0 and "1.5 m, 1-sigma per axis" in shown.output
+    out = tmp_path / "bad.fpack"
+    res = runner.invoke(mapbuild_app, ["build", str(brighton_ortho), "--out", str(out), "--map-accuracy-m", "-1"])
+    assert res.exit_code == 2 and "--map-accuracy-m" in res.output and not out.exists()
 
 
 def test_exact_tiles_retrieve_themselves(brighton_pack: Path) -> None:

@@ -27,6 +27,7 @@ OPTIONS = {
     "tile_px": "--tile-px",
     "scheduler": "--scheduler",
     "workers": "--workers",
+    "map_accuracy_m": "--map-accuracy-m",
 }
 
 
@@ -56,6 +57,11 @@ def build(
     workers: Annotated[
         int | None, typer.Option("--workers", help="Start a local Dask cluster of N worker processes.")
     ] = None,
+    map_accuracy_m: Annotated[
+        float | None,
+        typer.Option("--map-accuracy-m", help="The orthophotos' horizontal accuracy, 1-sigma per axis (m): added "
+                     "to the std the runtime reports [not declared: 0]."),
+    ] = None,
 ) -> None:
     """Build a complete map pack: tiles, VLAD vocabulary, tile descriptors and search index."""
     from mapbuild import build as build_lib  # lazily: the entry point tunes the process before torch loads
@@ -78,4 +84,5 @@ def build(
             log=typer.echo,
             scheduler=scheduler,
             workers=workers,
+            map_accuracy_m=map_accuracy_m,
         )

@@ -63,6 +63,7 @@ def summary(pack: MapPack) -> dict[str, Any]:
         "skipped": {k: tile_stage.get("summary", {}).get(k) for k in ("skipped_invalid", "skipped_outside")},
         "bounds": {"pack_crs": list(b), "wgs84": list(pack.bounds_wgs84)},
         "map_area_km2": (b[2] - b[0]) * (b[3] - b[1]) / 1e6,
+        "map_accuracy_m": m.get("map_accuracy_m"),
         "tiles_area_km2": covered_area_m2(pack) / 1e6,
         "sources": [
             {"name": s["name"], "size": s["size"], "bands": s.get("bands"), "bands_used": s.get("bands_used")}
@@ -123,6 +124,8 @@ def format_summary(s: dict[str, Any]) -> str:
         "          lon {:.6f}..{:.6f}  lat {:.6f}..{:.6f}".format(
             b["wgs84"][0], b["wgs84"][2], b["wgs84"][1], b["wgs84"][3]
         ),
+        "accuracy  " + ("not declared (--map-accuracy-m)" if s.get("map_accuracy_m") is None
+                        else f"{s['map_accuracy_m']:g} m, 1-sigma per axis"),
         "sources   " + ", ".join(f"{x['name']} ({_mb(x['size'])})" for x in s["sources"]),
         *(f"  bands   {x['name']}: {describe_bands(x.get('bands'), x.get('bands_used'))}" for x in s["sources"]),
         "stages",

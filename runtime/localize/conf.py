@@ -167,6 +167,9 @@ def check_run_conf(conf: RunConf) -> None:
         raise ConfigError("vpr.threads", f"must be at least 1, got {conf.vpr.threads}")
     check_verify_conf(conf.vpr.verify, "vpr.verify")
     check_integrity_conf(conf.pipeline.fusion.integrity, "pipeline.fusion.integrity")
+    acc = conf.pipeline.fusion.map_accuracy_m
+    if acc is not None and not (math.isfinite(acc) and acc >= 0):
+        raise ConfigError("pipeline.fusion.map_accuracy_m", f"must be a distance of 0 m or more, got {acc}")
     check_strip_conf(conf.pipeline.strip, "pipeline.strip")
 
 

@@ -134,6 +134,10 @@ class FusionConf:
     realign_after_disagreements: int = 3  # consecutive trusted alignments off the EKF
     vpr_only_top: int = 3
     anchored_updates: bool = True  # long-term-memory corrector on/off (for ablations)
+    # The map's own horizontal accuracy against the Earth, 1-sigma per axis (m): its georeferencing error is
+    # common to every fix, so no number of fixes shrinks it. Added to the reported covariance (std, HPL,
+    # GPS_INPUT), not to the filter. None: what the pack declares (`mapbuild build --map-accuracy-m`), else 0.
+    map_accuracy_m: float | None = None
     # Successive alignments share up to N-1 of their N keyframes, so feeding each one to the EKF as an
     # independent observation counts every keyframe up to N times; scaling its covariance by N keeps the
     # information per update at about one keyframe's worth (measured: NEES much closer to 2).
@@ -253,6 +257,7 @@ class Fusion:
         self._jumps: deque[tuple[int, F64]] = deque(maxlen=64)  # odometry discontinuities (time, jump)
         self._reg_ground: deque[F64] = deque(maxlen=16)  # odom positions of the recent registration fixes
         self.strips = StripEvidence(conf.strip)  # the accepted strip matches of this odom frame
+        self._map_var = float(conf.map_accuracy_m or 0.0) ** 2
         if baseline is Baseline.VIO_IP and initial_pose is None:
             raise ValueError("the vio-ip baseline needs the initial pose")
 
@@ -285,7 +290,9 @@ class Fusion:
         return self._with_hpl(self._with_gap(self._propagate(t_ns, p_odom)))
 
     def _with_hpl(self, st: FusedState) -> FusedState:
-        return replace(st, hpl_m=protection_level(st.cov, self.conf.integrity.integrity_risk))
+        """The reported state: the filter's covariance plus the map's own error, and its protection level."""
+        cov = st.cov + self._map_var * np.eye(2) if self._map_var else st.cov
+        return replace(st, cov=cov, hpl_m=protection_level(cov, self.conf.integrity.integrity_risk))
 
     def _corrections(self) -> tuple[int, int]:
         c = self.counts

@@ -26,7 +26,7 @@ import math
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -59,7 +59,7 @@ from runtime.localize.recorders import (
 from runtime.localize.vio_ip import initial_pose_from_truth, truth_flight
 from runtime.localize.worker import QueryWorker
 from runtime.output import TrajectoryRow, TrajectoryWriter, read_retrievals, write_run_json
-from runtime.pack.format import TILE_IMAGES
+from runtime.pack.format import MAP_ACCURACY_KEY, TILE_IMAGES
 from runtime.types import F64
 
 VERSION = 1
@@ -101,6 +101,7 @@ def run(conf: PipelineConf | RunConf, inputs: RunInputs, progress: Callable[[str
     rc = conf if isinstance(conf, RunConf) else run_conf(conf)
     spec = inputs.source or SourceSpec(flight=inputs.flight)
     pack = MapPack.open(inputs.pack)
+    rc = with_map_accuracy(rc, pack)
     no_vpr = inputs.retrievals is not None or rc.pipeline.baseline is Baseline.VIO_IP
     # Pixels are needed by the VIO and the VPR; replaying recorded poses against recorded retrievals needs none.
     need_images = not no_vpr or not isinstance(odometry, RecordedOdometry)
@@ -110,6 +111,16 @@ def run(conf: PipelineConf | RunConf, inputs: RunInputs, progress: Callable[[str
                     sinks=sinks or (), meta=meta or {}, no_vpr=no_vpr, stop=stop)
     finally:
         source.close()
+
+
+def with_map_accuracy(rc: RunConf, pack: Any) -> RunConf:
+    """``rc`` with the map's accuracy resolved (``pipeline.fusion.map_accuracy_m``: the configured one, else
+    the pack's declared one, else 0), so that ``run.json`` records the value the run used."""
+    fc = rc.pipeline.fusion
+    if fc.map_accuracy_m is not None:
+        return rc
+    acc = float(pack.manifest.get(MAP_ACCURACY_KEY) or 0.0)
+    return replace(rc, pipeline=replace(rc.pipeline, fusion=replace(fc, map_accuracy_m=acc)))
 
 
 def _run(rc: RunConf, inputs: RunInputs, spec: Any, source: Any, pack: Any, *, say: Callable[[str], None],

@@ -14,6 +14,8 @@ PACK_SUFFIX = ".fpack"
 SCHEMA_VERSION = "1.0.0"
 
 MANIFEST_NAME = "manifest.json"
+# Optional manifest field: the map's horizontal accuracy against the Earth, 1-sigma per axis, metres.
+MAP_ACCURACY_KEY = "map_accuracy_m"
 TABLE_NAME = "tiles.duckdb"
 ARRAYS_NAME = "arrays.zarr"
 BLOBS_DIR = "blobs"
