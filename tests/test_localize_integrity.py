@@ -125,6 +125,27 @@ def test_compass_disagreement_makes_a_hypothesis_suspect(compass_offset_deg: flo
         assert h is not None and h.compass_suspect and mon.counts.suspect_confirmations == 1
 
 
+@pytest.mark.parametrize("strip_offset_deg,overruled", [(2.0, True), (35.0, False), (15.0, False)])
+def test_a_strip_yaw_overrules_a_biased_compass(strip_offset_deg: float, overruled: bool) -> None:
+    """A compass 35 deg off, and an accepted strip match's yaw: agreeing with the tile evidence (within the
+    strip agreement), it overrules the compass and the fix is earned as without one; agreeing with the compass
+    instead, or with neither, it leaves the hypothesis suspect (twice the evidence)."""
+    rng = np.random.default_rng(3)
+    p = _track(8, step=20.0)
+    q = _mapped(p, 0.7, CENTRE) + rng.normal(0, REG_SD, p.shape)
+    mon = _monitor()
+    for _ in range(10):
+        mon.on_compass(0.7 + math.radians(35.0) + rng.normal(0, math.radians(2)))
+    mon.on_strip_yaw(0.7 + math.radians(strip_offset_deg), math.radians(6.0))
+    _feed(mon, p, q)
+    h = mon.confirmed()
+    assert (h is not None) is overruled
+    if overruled:
+        assert h is not None and not h.compass_suspect and mon.counts.compass_overruled == 1
+    else:
+        assert mon.counts.compass_rejections >= 1 and mon.counts.compass_overruled == 0
+
+
 def _innovations(mon: IntegrityMonitor, nus: np.ndarray, S: np.ndarray) -> list[Verdict]:
     return [mon.on_innovation(nu, S) for nu in nus]
 

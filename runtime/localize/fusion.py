@@ -569,6 +569,7 @@ class Fusion:
         self.counts.strip_fixes += 1
         pc = np.asarray(p_odom_capture, float)[:3] + self._jump_since(int(t_capture_ns))
         self.registration_yaw_map_odom = float(yaw_map_odom)
+        self.integrity.on_strip_yaw(float(yaw_map_odom), math.radians(self.conf.strip.agree_yaw_deg))
         al = self.strips.add(int(t_capture_ns), pc, float(yaw_map_odom), en_map, cov, travel_m)
         if al is None or (self.ekf is not None and self.status is FixStatus.ALIGNED):
             return False

@@ -36,7 +36,9 @@ A fix is earned (:meth:`IntegrityMonitor.confirmed`) by the best hypothesis when
 - and, where a compass exists, the hypothesis' yaw agrees with the compass within ``compass_sigmas`` times
   the compass noise measured in flight (:class:`CompassTrack`). A disagreeing yaw is *suspect*: the fix then
   needs ``suspect_factor`` times the support, extent and margin (a biased compass must not stop a fix, and a
-  wrong yaw must not pass quietly); it is counted.
+  wrong yaw must not pass quietly); it is counted. An accepted strip match whose yaw agrees with the
+  hypothesis' overrules the compass (``compass_overruled``): two independent yaws, one of them from the ground
+  flown with neither compass nor tiles in it, against one sensor; the fix is then earned as without a compass.
 
 After the fix (:meth:`IntegrityMonitor.on_innovation`) every keyframe's normalised innovation squared against
 the EKF is tested: a gross one (beyond the ``gross_prob`` chi-square(2) quantile) confirmed by a second within
@@ -170,6 +172,7 @@ class IntegrityCounts:
     confirmations: int = 0
     suspect_confirmations: int = 0  # fixes earned against the compass (with the stricter evidence)
     compass_rejections: int = 0  # confirmations held back because the yaw disagreed with the compass
+    compass_overruled: int = 0  # compass objections set aside: an accepted strip match's yaw agreed instead
     contested: int = 0  # keyframes at which a rival's own support held the best hypothesis back
     gross: int = 0
     sustained: int = 0
@@ -237,6 +240,8 @@ class IntegrityMonitor:
         self.hypotheses: list[Hypothesis] = []
         self.anchored: int | None = None  # ident of the hypothesis the fix rests on
         self.compass = CompassTrack()
+        # (map yaw of the odom frame, tolerance) of the latest accepted strip match (see _compass_suspect)
+        self._strip_yaw: tuple[float, float] | None = None
         self.counts = IntegrityCounts()
         self.drift_frac = 0.02
         self._next_id = 0
@@ -290,11 +295,17 @@ class IntegrityMonitor:
         self.evidence.clear()
         self.hypotheses.clear()
         self.compass.clear()
+        self._strip_yaw = None
         self._doubt_ns = None
         self._reset_monitor()
 
     def on_compass(self, yaw_map_odom: float) -> None:
         self.compass.add(yaw_map_odom)
+
+    def on_strip_yaw(self, yaw_map_odom: float, tolerance_rad: float) -> None:
+        """An accepted strip match's yaw of the odom frame: the ground flown, matched over every yaw, with no
+        compass and no tile in it."""
+        self._strip_yaw = (float(yaw_map_odom), float(tolerance_rad))
 
     # --- the fix ------------------------------------------------------------------------------------
     def ranked(self) -> list[Hypothesis]:
@@ -342,6 +353,8 @@ class IntegrityMonitor:
             return None
         self.counts.confirmations += 1
         self.counts.suspect_confirmations += int(suspect)
+        self.counts.compass_overruled += int(not suspect and self.compass.estimate() is not None
+                                             and self._strip_agrees(h) and self._compass_disagrees(h))
         self._doubt_ns = None
         self.anchored = h.ident
         self._reset_monitor()
@@ -378,7 +391,7 @@ class IntegrityMonitor:
         """Which keyframes of the evidence count towards a fix: those since the doubt (all without one)."""
         return np.array([e.t_ns >= (self._doubt_ns or 0) for e in self.evidence], bool)
 
-    def _compass_suspect(self, h: Hypothesis) -> bool:
+    def _compass_disagrees(self, h: Hypothesis) -> bool:
         est = self.compass.estimate()
         if est is None:
             return False
@@ -386,6 +399,17 @@ class IntegrityMonitor:
         sig = math.sqrt(sd**2 / max(self.compass.n, 1) + math.radians(self.conf.compass_floor_deg) ** 2
                         + h.alignment.yaw_std_rad**2 + sd**2)
         return abs(wrap(h.alignment.yaw - mean)) > self.conf.compass_sigmas * sig
+
+    def _compass_suspect(self, h: Hypothesis) -> bool:
+        if not self._compass_disagrees(h):
+            return False
+        # Two independent yaws against the compass: an accepted strip match (which never sees the compass or
+        # a tile) agreeing with the tile evidence's yaw says the compass is the one that is off. The hypothesis
+        # still has to earn its fix as without a compass, which is never easier than that.
+        return not self._strip_agrees(h)
+
+    def _strip_agrees(self, h: Hypothesis) -> bool:
+        return self._strip_yaw is not None and abs(wrap(h.alignment.yaw - self._strip_yaw[0])) <= self._strip_yaw[1]
 
     # --- after the fix ------------------------------------------------------------------------------
     def on_innovation(self, nu: F64, S: F64) -> Verdict:
