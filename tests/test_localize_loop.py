@@ -230,6 +230,11 @@ def test_run_reports_the_packs_map_accuracy(world: dict[str, Path], first_run: P
         assert doc["config"]["pipeline"]["fusion"]["map_accuracy_m"] == want
         tr = read_trajectory(out / "trajectory.csv")
         assert np.all(tr.std >= want - 1e-3)
+    (tmp_path / "bad.yaml").write_text(yaml.safe_dump({"pipeline": {"fusion": {"map_accuracy_m": -1.0}}}))
+    res = _cli("--pack", pack, "--flight", world["flight"], "--out", tmp_path / "bad", "--conf",
+               tmp_path / "bad.yaml", "--quiet")
+    assert res.exit_code == 2 and "pipeline.fusion.map_accuracy_m" in res.output
+    assert not (tmp_path / "bad" / "trajectory.csv").exists()
 
 
 # --- the run configuration --------------------------------------------------------------------------------------
