@@ -41,7 +41,9 @@ sys.path.insert(0, str(REPO))
 PROFILE = [
     ("vio", "frame", "VIO, all of it"),
     ("vio.frontend", "frame", "  front end: KLT tracking, keyframe choice"),
-    ("vio.backend", "frame", "  back end: smoother update (keyframes)"),
+    ("vio.backend.submit", "frame", "  back end: keyframe sent to its process"),
+    ("vio.backend.wait", "frame", "  back end: waiting for the previous keyframe's update (as fast as possible)"),
+    ("vio.backend", "back end", "  back end: smoother update (keyframes; its own process with the run's placement)"),
     ("fusion.retrievals", "frame", "fusion of finished queries: filter, alignment, integrity"),
     ("fusion+write", "frame", "EKF predict/update + output row"),
     ("frame_latency", "frame", "frame latency: arrival to row written"),
@@ -120,7 +122,13 @@ def measure(pack: Path, flight: Path, out: Path, realtime: bool, profile: bool,
 
         prof = cProfile.Profile()
     load0 = os.getloadavg()
-    cpu0, main0, wall0 = time.process_time(), time.thread_time(), time.perf_counter()
+    import resource
+
+    def children_cpu() -> float:  # the VIO back end's process, once it has ended (the run closes it)
+        ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return ru.ru_utime + ru.ru_stime
+
+    cpu0, main0, wall0 = time.process_time() + children_cpu(), time.thread_time(), time.perf_counter()
     if prof is not None:
         prof.enable()
     doc = run_pipeline(conf, RunInputs(pack, flight, out))
@@ -128,7 +136,7 @@ def measure(pack: Path, flight: Path, out: Path, realtime: bool, profile: bool,
         prof.disable()
         prof.dump_stats(str(out.parent / f"{out.name}.prof"))
     wall = time.perf_counter() - wall0
-    cpu, main = time.process_time() - cpu0, time.thread_time() - main0
+    cpu, main = time.process_time() + children_cpu() - cpu0, time.thread_time() - main0
     load1 = os.getloadavg()
     ev = evaluate_run(out, flight, pack, plots=False).evaluation
     n = int(doc["counts"]["frames"])
@@ -149,7 +157,8 @@ def table(r: dict[str, Any], label: str) -> str:
              f"| frame path CPU per frame (main thread: VIO + fusion + output) | {fp_ms:.1f} ms | "
              f"<= {period_ms:.1f} ms | {fp_ms / period_ms:.2f} |",
              f"| frame latency p99 (arrival to row written) | {lat_p99:.1f} ms | <= 50 ms | {lat_p99 / 50:.2f} |",
-             f"| process CPU / wall (cores busy on average) | {r['cpu_s'] / r['wall_s']:.2f} | <= 2 | "
+             "| CPU / wall, the back end's process included (cores busy on average) | "
+             f"{r['cpu_s'] / r['wall_s']:.2f} | <= 2 | "
              f"{r['cpu_s'] / r['wall_s'] / 2:.2f} |",
              f"| time to first fix | {r['ttff_s']:.1f} s | < 60 s | {r['ttff_s'] / 60:.2f} |",
              f"| ATE mean from the first fix | {r['ate_mean_m']:.2f} m | <= 15 m | {r['ate_mean_m'] / 15:.2f} |",

@@ -95,6 +95,9 @@ def test_end_to_end_kidnapped_start(world: dict[str, Path], full_run: Path) -> N
     for name, c in cpu.items():  # one thread's CPU time is at most the wall time it took
         assert c["n"] == wall[name]["n"] and c["mean_ms"] <= 1.05 * wall[name]["mean_ms"] + 1.0, name
     assert cpu["vio.frontend"]["n"] == cpu["vio"]["n"] > cpu["vio.backend"]["n"]
+    # the smoother runs in its own process (its CPU is the process's): the frame thread only sends and takes
+    assert doc["config"]["vio"]["backend"]["placement"] == "process" and doc["counts"]["vio_backend_restarts"] == 0
+    assert cpu["vio.backend.submit"]["n"] > 0.5 * cpu["vio.backend"]["n"]
     tum = (full_run / "trajectory.tum").read_text().splitlines()[1:]
     assert len(tum) == n and all(len(line.split()) == 8 for line in tum)
 

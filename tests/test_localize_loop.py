@@ -281,10 +281,13 @@ def test_conf_file_layers_and_option_errors(world: dict[str, Path], first_run: P
     res = _cli("--conf", f, "--vio-preset", "realtime", "--out", tmp_path / "preset", *replay)
     assert res.exit_code == 0, res.output
     vio = json.loads((tmp_path / "preset" / "run.json").read_text())["config_requested"]["vio"]
-    from runtime.config import to_dict
-    from runtime.vio.conf import make_conf
+    from runtime.config import resolve, to_dict
+    from runtime.localize.conf import RUN_VIO
+    from runtime.vio.conf import PRESETS, VioConf
 
-    assert vio == to_dict(make_conf("realtime"))  # another preset given: the file's VIO settings were its own
+    # another preset given: the file's VIO settings were its own (the run's placement of the back end stays)
+    assert vio == to_dict(resolve(VioConf, PRESETS["realtime"], RUN_VIO))
+    assert vio["backend"]["placement"] == "process" and vio["backend"]["landmark_window"] == "oldest-keyframe"
     bad = tmp_path / "bad.yaml"
     bad.write_text(yaml.safe_dump({"pipeline": {"top_kk": 3}}))
     res = _cli("--conf", bad, "--out", tmp_path / "x", *replay)

@@ -103,6 +103,10 @@ class RunConf:
 
 SECTIONS = ("pipeline", "vio", "vpr")
 
+# What a run sets over the VIO presets: the smoother in a process of its own, so that no optimisation holds up the
+# frame path (runtime.vio.remote); the VIO's own default, for its tests and benchmarks, is inline.
+RUN_VIO: dict[str, Any] = {"backend": {"placement": "process"}}
+
 
 def pipeline_conf(baseline: Baseline | str = Baseline.FULL, **settings: Any) -> PipelineConf:
     """The pipeline configuration of ``baseline`` with ``settings`` (fields of :class:`PipelineConf`, nested
@@ -115,7 +119,7 @@ def run_conf(pipeline: PipelineConf) -> RunConf:
     if pipeline.vio_preset not in VIO_PRESETS:
         raise ConfigError("pipeline.vio_preset", f"unknown preset {pipeline.vio_preset!r}",
                           hint=f"choose one of {sorted(VIO_PRESETS)}")
-    return RunConf(pipeline, resolve(VioConf, VIO_PRESETS[pipeline.vio_preset]), VprRunConf())
+    return RunConf(pipeline, resolve(VioConf, _merge(VIO_PRESETS[pipeline.vio_preset], RUN_VIO)), VprRunConf())
 
 
 def resolve_run_conf(*layers: Mapping[str, Any] | None) -> RunConf:
@@ -140,7 +144,8 @@ def resolve_run_conf(*layers: Mapping[str, Any] | None) -> RunConf:
     if pipeline.vio_preset not in VIO_PRESETS:
         raise ConfigError("pipeline.vio_preset", f"unknown preset {pipeline.vio_preset!r}",
                           hint=f"choose one of {sorted(VIO_PRESETS)}")
-    vio = _section(VioConf, "vio", _merge(to_dict(resolve(VioConf, VIO_PRESETS[pipeline.vio_preset])), merged["vio"]))
+    preset = resolve(VioConf, _merge(VIO_PRESETS[pipeline.vio_preset], RUN_VIO))
+    vio = _section(VioConf, "vio", _merge(to_dict(preset), merged["vio"]))
     conf = RunConf(pipeline, vio, _section(VprRunConf, "vpr", merged["vpr"]))
     check_run_conf(conf)
     return conf

@@ -63,11 +63,12 @@ class VioOdometry:
     VIO configuration before the flight's calibration (or a pipeline configuration: its VIO preset)."""
 
     def __init__(self, flight: Any, conf: Any) -> None:
-        from runtime.vio.conf import make_conf
+        from runtime.localize.conf import run_conf
         from runtime.vio.pipeline import VioEstimator
         from runtime.vio.predict import ImuPredictor
 
-        vio_conf = conf if isinstance(conf, VioConf) else make_conf(conf.vio_preset)
+        # a pipeline configuration: the VIO a run of it uses (its preset, the run's placement of the back end)
+        vio_conf = conf if isinstance(conf, VioConf) else run_conf(conf).vio
         flight = calibration(flight)
         self.vio = VioEstimator(flight.camera, vio_conf_for(flight, vio_conf))
         # the source's IMU samples are in the IMU frame; the estimator works in the body frame
@@ -109,6 +110,10 @@ class VioOdometry:
     def predict(self, t_ns: int) -> PosePrediction | None:
         """The pose at ``t_ns`` from the IMU alone (no frame since the last one): :mod:`runtime.vio.predict`."""
         return self._predictor.predict(t_ns)
+
+    def close(self) -> None:
+        """Stop the VIO's back end process, if it has one."""
+        self.vio.close()
 
     def agl(self, p_odom: F64) -> float | None:
         """Height above the ground plane the VIO estimated (None until it has one)."""

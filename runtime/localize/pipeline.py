@@ -175,8 +175,12 @@ def _run(rc: RunConf, inputs: RunInputs, spec: Any, source: Any, pack: Any, *, s
                      truth_flight=truth_flight(source, spec), pack=pack, live=bool(getattr(source, "live", False)),
                      has_range=Stream.RANGE in source.streams, has_heading=Stream.HEADING in source.streams,
                      say=say, n_known=n_known, strip_log=strip_log)
-    with writer, abandon_on_error(odo_log, truth):
-        loop.replay(source, stop)
+    try:
+        with writer, abandon_on_error(odo_log, truth):
+            loop.replay(source, stop)
+    finally:
+        if odometry is None:
+            odo.close()  # the VIO's back end process
     ret_log.close()
     strip_log.close()
     wall = time.perf_counter() - loop.wall0

@@ -281,6 +281,16 @@ def start_report(rc: RunConf, inputs: Any, spec: Any, source: Any, pack: Any, od
     }
 
 
+def vio_counts(odometry: Any) -> dict[str, int]:
+    """The VIO's own counts (a recorded odometry has none): keyframes whose frame waited for the back end's
+    process (the machine slower than a keyframe interval), and back end processes started again."""
+    vio = getattr(odometry, "vio", None)
+    if vio is None:
+        return {}
+    return {"vio_backend_waits": vio.stats.backend_waits,
+            "vio_backend_restarts": int(getattr(vio.backend, "restarts", 0))}
+
+
 def finish_report(doc: dict[str, Any], loop: FrameLoop, inputs: Any, spec: Any,
                   external: Sequence[Any], wall: float, notes: list[str]) -> None:
     """``run.json`` of the finished run: counts, timings, errors (refuses a run that produced no track)."""
@@ -330,6 +340,7 @@ def finish_report(doc: dict[str, Any], loop: FrameLoop, inputs: Any, spec: Any,
             "output_rows_lost": writer.rows_lost,
             "camera_frames": st.n_seen, "camera_gaps": c.camera_gaps, "gap_rows": c.gap_rows,
             "longest_camera_gap_s": c.longest_camera_gap_ns * 1e-9,
+            **vio_counts(loop.odometry),
         },
         vpr_errors=st.vpr_errors,
         frame_errors=st.bad_frames,

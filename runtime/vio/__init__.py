@@ -1,4 +1,5 @@
-"""Monocular visual-inertial odometry for a nadir camera (FoundLoc's VIO stage). Pure math, no file I/O.
+"""Monocular visual-inertial odometry for a nadir camera (FoundLoc's VIO stage). Pure math, no file I/O (the
+back end's process talks over a pipe).
 
 Stages (one module each):
     :mod:`~runtime.vio.frontend`    grid Shi-Tomasi corners, gyro-predicted pyramidal KLT, homography RANSAC,
@@ -8,6 +9,8 @@ Stages (one module each):
                                     flow-inertial alignment (in motion without a rangefinder)
     :mod:`~runtime.vio.backend`     GTSAM fixed-lag smoother: CombinedImuFactor, projection factors to ground
                                     landmarks, accelerometer-bias prior, range / baro altitude factors
+    :mod:`~runtime.vio.remote`      the back end in a process of its own (``backend.placement: process``,
+                                    what ``foundloc run`` uses): the frame path never waits for the smoother
     :mod:`~runtime.vio.pipeline`    :class:`VioEstimator` state machine (status, resets), ``run_on_flight``
     :mod:`~runtime.vio.metrics`     4-DoF (position + yaw) alignment, drift and scale error
     :mod:`~runtime.vio.synthetic`   analytic trajectories, exact IMU and rendered frames (tests, bench)

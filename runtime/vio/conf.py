@@ -46,6 +46,16 @@ class LandmarkWindow(enum.Enum):
     OLDEST_KEYFRAME = "oldest-keyframe"
 
 
+class Placement(enum.Enum):
+    """Where the back end's smoother runs (:mod:`runtime.vio.remote`). ``INLINE``: in the caller's thread, each
+    keyframe's frame waits for its update and reports the smoothed state. ``PROCESS``: in a process of its own;
+    the keyframe's frame reports the IMU prediction and the smoothed state is taken at the next keyframe, so the
+    frame path never waits for an optimisation (GTSAM holds the GIL while it optimises: a thread would not do)."""
+
+    INLINE = "inline"
+    PROCESS = "process"
+
+
 @dataclass(frozen=True)
 class FrontendConf:
     max_features: int = 180
@@ -154,6 +164,7 @@ class BackendConf:
     lm_lambda_initial: float = 1e-5  # Levenberg-Marquardt damping at each keyframe's first iteration
     lm_max_retries: int = 3  # failed damped trials before a continuation iteration stops (Backend._optimise)
     landmark_window: LandmarkWindow = LandmarkWindow.LAST_SEEN
+    placement: Placement = Placement.INLINE  # ``foundloc run`` runs it in a process (runtime.localize.conf)
 
     def __post_init__(self) -> None:
         coerce_enum_fields(self)

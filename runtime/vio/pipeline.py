@@ -17,6 +17,14 @@ State machine (reported in :class:`runtime.types.VioStatus`):
   optimisation, a long IMU gap, or ``max_degraded_s`` of IMU-only propagation. The restart keeps
   the last good pose (the odometry frame stays continuous) with a broad velocity prior.
 
+Where the back end runs (``BackendConf.placement``): ``INLINE``, a keyframe's frame waits for the smoother and
+reports its smoothed state. ``PROCESS`` (``foundloc run``; :mod:`runtime.vio.remote`): once the window's scale has
+passed the flow check, a keyframe's frame sends the keyframe to the back end's process and reports the IMU
+prediction from the keyframe before; the smoothed state is taken at the next keyframe (waiting for it only when
+the machine is slower than a keyframe interval, counted in ``VioStats.backend_waits``), so a replay's output does
+not depend on the machine's timing. Until the check passes (the start of a window) the keyframe is waited for as
+inline: the check needs the smoothed states.
+
 The output is never NaN: every estimate is checked before it is returned.
 """
 
@@ -37,11 +45,12 @@ from runtime.frames import make_T
 from runtime.timing import StageClock
 from runtime.types import Keyframe, VioEstimate, VioStatus
 from runtime.vio.backend import Backend, BackendError, InconsistentStateError, KfState
-from runtime.vio.conf import VioConf
+from runtime.vio.conf import Placement, VioConf
 from runtime.vio.flowcheck import FlowMetric, GateResult, ScaleGate
 from runtime.vio.frontend import FrameTracks, Frontend
 from runtime.vio.imu import ImuBuffer, preintegration_params
 from runtime.vio.initialise import FlowAlignment, R_from_gravity, initialise, velocity_from_flow
+from runtime.vio.remote import RemoteBackend
 
 F64 = NDArray[np.float64]
 
@@ -59,6 +68,17 @@ class VioStats:
     # the flow check when the estimator first reported tracking (None: it never did, or had no height)
     first_pass: GateResult | None = None
     gate_log: list[tuple[int, GateResult]] = field(default_factory=list)
+    backend_waits: int = 0  # keyframes whose frame waited for the previous keyframe's update (process placement)
+
+
+@dataclass(frozen=True)
+class _Submitted:
+    """A keyframe in the back end process whose state is taken at the next keyframe (``Placement.PROCESS``)."""
+
+    t_ns: int
+    image: NDArray[np.uint8]
+    index: int  # its index in the window
+
 
 
 class VioEstimator:
@@ -68,7 +88,12 @@ class VioEstimator:
         self.frontend = Frontend(camera, self.conf.frontend)
         self.imu = ImuBuffer()
         self.pim_params = preintegration_params(self.conf.imu)
-        self.backend = Backend(camera, self.conf, self.pim_params)
+        self.backend: Backend | RemoteBackend
+        if self.conf.backend.placement is Placement.PROCESS:
+            self.backend = RemoteBackend(camera, self.conf)
+        else:
+            self.backend = Backend(camera, self.conf, self.pim_params)
+        self._submitted: _Submitted | None = None
         self.R_body_cam = camera.T_body_cam_matrix[:3, :3]
         self.stats = VioStats()
         # this frame's time per stage: front end (tracking), back end (smoother, keyframes only)
@@ -95,6 +120,11 @@ class VioEstimator:
         self._after_shock = False  # re-armed by a shock: agreement at rest suffices, the status is DEGRADED
         self._gate_fails = 0
         self._shock_end: int | None = None  # the last clipped IMU sample (ImuBuffer.saturated)
+
+    def close(self) -> None:
+        """Stop the back end's process, if it has one (idempotent)."""
+        if isinstance(self.backend, RemoteBackend):
+            self.backend.close()
 
     @property
     def keyframe_state(self) -> KfState | None:
@@ -183,6 +213,7 @@ class VioEstimator:
         measures the velocity again (from the flow and the range or barometer) instead of taking the wrong one."""
         self.stats.resets += 1
         self.stats.reasons.append(f"{t_ns}: reset: {why.strip().splitlines()[0]}")
+        self._submitted = None
         self._after_shock = False
         last, kf = self._last, self._last_kf
         self._pim = None
@@ -256,7 +287,9 @@ class VioEstimator:
         self._shock(t_prev, t_ns)
         self.imu.integrate(self._pim, t_prev, t_ns)
         vision_ok = not tracks.textureless
-        dt_kf = (t_ns - self._last_kf.t_ns) * 1e-9
+        # since the last keyframe given to the back end (with a process, its state may not be back yet)
+        t_kf = self._submitted.t_ns if self._submitted is not None else self._last_kf.t_ns
+        dt_kf = (t_ns - t_kf) * 1e-9
         degraded = (not vision_ok) or gap > c.imu.gap_s
         if degraded:
             self._degraded_since = self._degraded_since or t_ns
@@ -269,24 +302,35 @@ class VioEstimator:
         is_kf = (tracks.is_keyframe and vision_ok and dt_kf >= c.frontend.kf_min_dt_s) \
             or dt_kf >= max(c.frontend.kf_max_dt_s, 0.2)
         self._prev_tracks = tracks
-        if is_kf:
-            rng = self._recent(self._range, t_ns)
-            baro = self._recent(self._baro, t_ns)
-            baro_z = baro - self._baro0 if baro is not None and self._baro0 is not None else None
-            with self.clock("backend"):
-                kf = self.backend.add_keyframe(t_ns, self._pim, tracks if vision_ok else None, rng, baro_z)
-            self._last_kf = kf
-            self._last_kf_image = image
-            self.stats.keyframes += 1
-            self._pim = gtsam.PreintegratedCombinedMeasurements(
-                self.pim_params, gtsam.imuBias.ConstantBias(kf.bias_acc, kf.bias_gyro))
+        if is_kf and self._submitted is not None:
+            self._take_submitted(t_ns)
+        if not is_kf:  # between keyframes: IMU prediction from the last keyframe
+            T, v, cov = self._predicted()
             if vision_ok:
-                self._observe(tracks, kf.T_odom_body, t_ns)
-            kf = self._gate_step(t_ns, kf, tracks)
-            status = self._status(kf, degraded)
-            return self._estimate(t_ns, kf.T_odom_body, kf.v_odom, kf.cov_pose, status, True)
-        # between keyframes: IMU prediction from the last keyframe
+                self._observe(tracks, T, t_ns)
+            return self._estimate(t_ns, T, v, cov, self._status(self._last_kf, degraded), False)
+        rng = self._recent(self._range, t_ns)
+        baro = self._recent(self._baro, t_ns)
+        baro_z = baro - self._baro0 if baro is not None and self._baro0 is not None else None
+        if isinstance(self.backend, RemoteBackend) and self._confirmed and not self._after_shock:
+            with self.clock("backend.submit"):
+                self.backend.submit_keyframe(t_ns, self._pim, tracks if vision_ok else None, rng, baro_z)
+            return self._submitted_keyframe(t_ns, image, degraded)
+        # inline, or a window whose scale the flow check has not passed yet: the check needs the smoothed states
+        # (predictions from the keyframe before, early in a window, hid the motion that makes the scale observable
+        # for two more seconds on a 10 Hz flight); that is the start of a window only
+        kf = self._smooth(t_ns, tracks if vision_ok else None, rng, baro_z)
+        self._keyframe_done(kf, image, t_ns)
+        self.stats.keyframes += 1
+        if vision_ok:
+            self._observe(tracks, kf.T_odom_body, t_ns)
+        kf = self._last_kf = self._gate_step(t_ns, kf, tracks)  # a window started again is the prediction's base
+        return self._estimate(t_ns, kf.T_odom_body, kf.v_odom, kf.cov_pose, self._status(kf, degraded), True)
+
+    def _predicted(self) -> tuple[F64, F64, F64]:
+        """Pose, velocity and pose covariance now: the last keyframe's state carried on by the IMU integrated since."""
         kf = self._last_kf
+        assert kf is not None and self._pim is not None
         nav = self._pim.predict(gtsam.NavState(gtsam.Pose3(kf.T_odom_body), kf.v_odom),
                                 gtsam.imuBias.ConstantBias(kf.bias_acc, kf.bias_gyro))
         R = kf.T_odom_body[:3, :3]
@@ -294,14 +338,52 @@ class VioEstimator:
         J[:3, :3] = R
         J[3:, 3:] = R
         cov = kf.cov_pose + J @ np.asarray(self._pim.preintMeasCov())[:6, :6] @ J.T
-        T = nav.pose().matrix()
-        if vision_ok:
-            self._observe(tracks, T, t_ns)
-        status = self._status(kf, degraded)
-        return self._estimate(t_ns, T, np.asarray(nav.velocity()), cov, status, False)
+        return nav.pose().matrix(), np.asarray(nav.velocity()), cov
+
+    def _submitted_keyframe(self, t_ns: int, image: NDArray[np.uint8], degraded: bool) -> VioEstimate:
+        """A keyframe just sent to the back end process: its frame reports the IMU prediction."""
+        assert self._last_kf is not None
+        self._submitted = _Submitted(t_ns, image, self._last_kf.index + 1)
+        self.stats.keyframes += 1
+        T, v, cov = self._predicted()
+        return self._estimate(t_ns, T, v, cov, self._status(self._last_kf, degraded), True)
+
+    def _smooth(self, t_ns: int, tracks: FrameTracks | None, rng: float | None, baro_z: float | None) -> KfState:
+        """The back end's update of a keyframe, waited for."""
+        assert self._pim is not None
+        if not isinstance(self.backend, RemoteBackend):
+            with self.clock("backend"):
+                return self.backend.add_keyframe(t_ns, self._pim, tracks, rng, baro_z)
+        with self.clock("backend.wait"):
+            kf = self.backend.add_keyframe(t_ns, self._pim, tracks, rng, baro_z)
+        self.clock.add("backend", self.backend.last_cpu_s, self.backend.last_wall_s)
+        return kf
+
+    def _keyframe_done(self, kf: KfState, image: NDArray[np.uint8], t_ns: int) -> None:
+        """A keyframe's smoothed state from the back end: the new base of the IMU prediction, integrated from it to
+        ``t_ns`` (the frame being processed)."""
+        self._last_kf = kf
+        self._last_kf_image = image
+        self._pim = gtsam.PreintegratedCombinedMeasurements(
+            self.pim_params, gtsam.imuBias.ConstantBias(kf.bias_acc, kf.bias_gyro))
+        self.imu.integrate(self._pim, kf.t_ns, t_ns)
+
+    def _take_submitted(self, t_ns: int) -> None:
+        """The state of the keyframe in the back end process, before the next one is submitted (waits for it if it
+        is not ready: counted). Taking it at a keyframe, not when it happens to be ready, keeps a replay's output
+        independent of the machine's timing."""
+        assert isinstance(self.backend, RemoteBackend) and self._submitted is not None
+        sub, self._submitted = self._submitted, None
+        if not self.backend.ready():
+            self.stats.backend_waits += 1
+        with self.clock("backend.wait"):
+            kf = self.backend.collect()
+        self.clock.add("backend", self.backend.last_cpu_s, self.backend.last_wall_s)
+        self._keyframe_done(kf, sub.image, t_ns)
 
     def _status(self, kf: KfState, degraded: bool) -> VioStatus:
-        if kf.index < 3:
+        index = self._submitted.index if self._submitted is not None else kf.index  # the newest keyframe's
+        if index < 3:
             return VioStatus.DEGRADED if self._after_shock else VioStatus.INITIALISING
         if not self._confirmed:
             return VioStatus.DEGRADED if self._after_shock else VioStatus.INITIALISING
@@ -370,6 +452,7 @@ class VioEstimator:
         if rng is not None:
             z_ground, ground_sigma = float(T[2, 3] - rng * T[2, 2]), c.backend.range_sigma_m
         self.stats.reinits += 1
+        self._submitted = None
         self.stats.reasons.append(f"{t_ns}: re-initialise: the window's velocity is {r.err_mps:.2f} m/s off the flow's "
                                   f"({r.z:.1f} sigma; scale {r.scale:.3f} at {r.speed_mps:.1f} m/s)")
         new_kf = self.backend.start(t_ns, T, v0, max(sigma, c.gate.min_sigma_mps), c.init.moving_tilt_sigma_rad,
@@ -407,6 +490,7 @@ class VioEstimator:
         check the status is DEGRADED at the last pose."""
         kf = self._last_kf
         self.stats.shocks += 1
+        self._submitted = None
         self.stats.reasons.append(f"{t_ns}: IMU shock (samples at the full-scale range): the window starts again "
                                   f"after {why.strip().splitlines()[0][:80]}")
         if kf is not None and self._last is not None:
@@ -563,10 +647,13 @@ def run(camera: PinholeRadTan, conf: VioConf, events: Iterator[tuple[str, int, A
     """Drive the estimator from a time-ordered stream of ``(kind, t_ns, payload)`` events
     (:meth:`VioEstimator.feed`); one estimate is yielded per frame."""
     vio = VioEstimator(camera, conf)
-    for kind, t_ns, payload in events:
-        e = vio.feed(kind, t_ns, payload)
-        if e is not None:
-            yield e
+    try:
+        for kind, t_ns, payload in events:
+            e = vio.feed(kind, t_ns, payload)
+            if e is not None:
+                yield e
+    finally:
+        vio.close()
 
 
 def conf_for_flight(conf: VioConf, flight: Any) -> VioConf:

@@ -1,0 +1,88 @@
+"""The VIO back end in its own process (``BackendConf.placement`` PROCESS, what ``foundloc run`` uses): the same
+smoothed states as inline, keyframe frames that report the IMU prediction instead of waiting, and a child that
+dies is started again through a reset."""
+
+from __future__ import annotations
+
+import os
+import signal
+
+import numpy as np
+import pytest
+from vio_helpers import camera, flight_events, load_texture
+
+from runtime.types import VioStatus
+from runtime.vio.conf import Placement, make_conf
+from runtime.vio.metrics import drift
+from runtime.vio.pipeline import VioEstimator
+from runtime.vio.remote import RemoteBackend
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def texture(pix4d_ortho):
+    return load_texture(pix4d_ortho)
+
+
+def _fly(texture, placement: Placement, kill_at_s: float | None = None):
+    tex, gsd = texture
+    traj, _, events = flight_events(tex, gsd, duration_s=9.0, seed=3)
+    vio = VioEstimator(camera(), make_conf("default", {"backend": {"placement": placement.value}}))
+    rows, states = [], {}
+    try:
+        for kind, t, payload in events:
+            if kill_at_s is not None and t * 1e-9 >= kill_at_s and isinstance(vio.backend, RemoteBackend):
+                os.kill(vio.backend._proc.pid, signal.SIGKILL)
+                vio.backend._proc.wait()
+                kill_at_s = None
+            e = vio.feed(kind, t, payload)
+            if e is None:
+                continue
+            assert np.isfinite(e.T_odom_body).all() and np.isfinite(e.cov_pose).all()
+            rows.append((t, e.T_odom_body[:3, 3].copy(), e.status, e.is_keyframe, traj.pose(t * 1e-9)[:3, 3]))
+            kf = vio.keyframe_state
+            if kf is not None:
+                states[kf.t_ns] = kf.T_odom_body[:3, 3].copy()
+    finally:
+        vio.close()
+    return vio, rows, states
+
+
+@pytest.fixture(scope="module")
+def inline(texture):
+    return _fly(texture, Placement.INLINE)
+
+
+def test_the_process_smooths_the_same_keyframes_as_inline(texture, inline) -> None:
+    vio_i, rows_i, states_i = inline
+    vio_p, rows_p, states_p = _fly(texture, Placement.PROCESS)
+    assert isinstance(vio_p.backend, RemoteBackend) and vio_p.backend._proc.returncode == 0  # closed, not killed
+    assert vio_i.stats.resets == vio_p.stats.resets == 0
+    assert vio_p.stats.keyframes == vio_i.stats.keyframes  # the same keyframe decisions
+    common = sorted(set(states_i) & set(states_p))
+    assert len(common) >= len(states_i) - 2  # the last keyframe is still in the process at the end
+    # the same back end on the same inputs: only the scale check's samples differ (taken at the prediction)
+    assert max(float(np.linalg.norm(states_i[t] - states_p[t])) for t in common) < 0.05
+    # a keyframe's own frame reports the IMU prediction from the keyframe before it
+    gap = [float(np.linalg.norm(p - states_p[t])) for t, p, _, k, _ in rows_p if k and t in states_p]
+    assert len(gap) >= len(common) - 2 and 0.0 < max(gap) < 0.1
+
+    def track(rows):
+        ok = [(p, g) for _, p, s, _, g in rows if s is VioStatus.TRACKING]
+        return drift(np.array([p for p, _ in ok]), np.array([g for _, g in ok]))
+
+    ri, rp = track(rows_i), track(rows_p)
+    assert rp.distance_m > 0.8 * ri.distance_m  # tracking starts at most a keyframe later
+    assert rp.rmse_m < 1.5 * ri.rmse_m + 0.05, (ri, rp)
+
+
+def test_a_back_end_process_that_dies_is_started_again_through_a_reset(texture, inline) -> None:
+    vio, rows, _ = _fly(texture, Placement.PROCESS, kill_at_s=5.0)
+    assert isinstance(vio.backend, RemoteBackend) and vio.backend.restarts == 1
+    assert vio.stats.resets >= 1 and any("back end process exited" in r for r in vio.stats.reasons)
+    after = [s for t, _, s, _, _ in rows if t * 1e-9 > 5.0]
+    assert VioStatus.RESET in after and after[-1] is VioStatus.TRACKING
+    # the odometry frame stays continuous over the restart: no jump beyond the motion between frames
+    steps = [float(np.linalg.norm(b[1] - a[1])) for a, b in zip(rows, rows[1:], strict=False) if a[0] * 1e-9 > 4.0]
+    assert max(steps) < 2.0
