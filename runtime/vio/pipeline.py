@@ -71,13 +71,14 @@ class VioStats:
     backend_waits: int = 0  # keyframes whose frame waited for the previous keyframe's update (process placement)
 
 
-@dataclass(frozen=True)
+@dataclass
 class _Submitted:
     """A keyframe in the back end process whose state is taken at the next keyframe (``Placement.PROCESS``)."""
 
     t_ns: int
     image: NDArray[np.uint8]
     index: int  # its index in the window
+    frames: list[int] = field(default_factory=list)  # the frames since: the IMU is integrated from it frame by frame
 
 
 
@@ -286,6 +287,8 @@ class VioEstimator:
         assert self._pim is not None and t_prev is not None and self._last_kf is not None
         self._shock(t_prev, t_ns)
         self.imu.integrate(self._pim, t_prev, t_ns)
+        if self._submitted is not None:
+            self._submitted.frames.append(t_ns)
         vision_ok = not tracks.textureless
         # since the last keyframe given to the back end (with a process, its state may not be back yet)
         t_kf = self._submitted.t_ns if self._submitted is not None else self._last_kf.t_ns
@@ -303,7 +306,7 @@ class VioEstimator:
             or dt_kf >= max(c.frontend.kf_max_dt_s, 0.2)
         self._prev_tracks = tracks
         if is_kf and self._submitted is not None:
-            self._take_submitted(t_ns)
+            self._take_submitted()
         if not is_kf:  # between keyframes: IMU prediction from the last keyframe
             T, v, cov = self._predicted()
             if vision_ok:
@@ -320,7 +323,7 @@ class VioEstimator:
         # (predictions from the keyframe before, early in a window, hid the motion that makes the scale observable
         # for two more seconds on a 10 Hz flight); that is the start of a window only
         kf = self._smooth(t_ns, tracks if vision_ok else None, rng, baro_z)
-        self._keyframe_done(kf, image, t_ns)
+        self._keyframe_done(kf, image, [])
         self.stats.keyframes += 1
         if vision_ok:
             self._observe(tracks, kf.T_odom_body, t_ns)
@@ -359,16 +362,20 @@ class VioEstimator:
         self.clock.add("backend", self.backend.last_cpu_s, self.backend.last_wall_s)
         return kf
 
-    def _keyframe_done(self, kf: KfState, image: NDArray[np.uint8], t_ns: int) -> None:
-        """A keyframe's smoothed state from the back end: the new base of the IMU prediction, integrated from it to
-        ``t_ns`` (the frame being processed)."""
+    def _keyframe_done(self, kf: KfState, image: NDArray[np.uint8], frames: list[int]) -> None:
+        """A keyframe's smoothed state from the back end: the new base of the IMU prediction, integrated from it
+        through ``frames`` (those since it, the last the one being processed) in the same pieces as inline, so that
+        the next keyframe's preintegration is the inline one to the bit."""
         self._last_kf = kf
         self._last_kf_image = image
         self._pim = gtsam.PreintegratedCombinedMeasurements(
             self.pim_params, gtsam.imuBias.ConstantBias(kf.bias_acc, kf.bias_gyro))
-        self.imu.integrate(self._pim, kf.t_ns, t_ns)
+        t0 = kf.t_ns
+        for t1 in frames:
+            self.imu.integrate(self._pim, t0, t1)
+            t0 = t1
 
-    def _take_submitted(self, t_ns: int) -> None:
+    def _take_submitted(self) -> None:
         """The state of the keyframe in the back end process, before the next one is submitted (waits for it if it
         is not ready: counted). Taking it at a keyframe, not when it happens to be ready, keeps a replay's output
         independent of the machine's timing."""
@@ -379,7 +386,7 @@ class VioEstimator:
         with self.clock("backend.wait"):
             kf = self.backend.collect()
         self.clock.add("backend", self.backend.last_cpu_s, self.backend.last_wall_s)
-        self._keyframe_done(kf, sub.image, t_ns)
+        self._keyframe_done(kf, sub.image, sub.frames)
 
     def _status(self, kf: KfState, degraded: bool) -> VioStatus:
         index = self._submitted.index if self._submitted is not None else kf.index  # the newest keyframe's
