@@ -225,16 +225,24 @@ def safe_member(root: Path, rel: str, what: str) -> Path:
 
 
 def check_no_escaping_links(root: Path) -> None:
-    """Refuse symlinks inside the pack that point outside it (a chunk or table swapped for a link)."""
+    """Refuse symlinks inside the pack that point outside it (a chunk or table swapped for a link).
+
+    ``os.scandir`` reads each entry's type from the directory itself: no ``stat`` per chunk file, which made this
+    walk a tenth of a single-photo query's time on a pack of a few thousand chunks. Links are not followed."""
     import os
 
     real_root = root.resolve()
-    for dirpath, dirnames, filenames in os.walk(root):
-        for name in dirnames + filenames:
-            f = Path(dirpath) / name
-            if f.is_symlink() and not f.resolve().is_relative_to(real_root):
-                raise PackIntegrityError(f"{f}: is a link to {f.resolve()}, outside the pack",
-                                         hint="packs must be self-contained; reinstall or rebuild the pack")
+    stack = [os.fspath(root)]
+    while stack:
+        with os.scandir(stack.pop()) as entries:
+            for e in entries:
+                if e.is_symlink():
+                    f = Path(e.path)
+                    if not f.resolve().is_relative_to(real_root):
+                        raise PackIntegrityError(f"{f}: is a link to {f.resolve()}, outside the pack",
+                                                 hint="packs must be self-contained; reinstall or rebuild the pack")
+                elif e.is_dir(follow_symlinks=False):
+                    stack.append(e.path)
 
 
 def _valid_array_name(name: str) -> bool:
