@@ -2,10 +2,11 @@
 your own (``--pack/--flight``) or a generated 24 Hz 640x512 one.
 
 One simulated flight (Pattern Eight at 60 m, 10 m/s, autumn appearance so the VPR works for its fixes)
-over a generated orthophoto; the full pipeline runs on it as ``foundloc run`` does: VIO on the frame path
-(main thread), VPR + sub-tile registration on the worker thread (every keyframe queried: the replay waits
-for the worker instead of dropping keyframes), frames decoded ahead by the prefetch thread. The process is
-pinned to ``--cores`` CPUs (2, the payload's budget) when the machine has more.
+over a generated orthophoto; the full pipeline runs on it as ``foundloc run`` does: the VIO front end on the
+frame path (main thread), its smoother in the back end's process, VPR + sub-tile registration on the worker
+thread (every keyframe queried: the replay waits for the worker instead of dropping keyframes), frames decoded
+ahead by the prefetch thread. The process (and the back end's, which inherits it) is pinned to ``--cores`` CPUs
+(2, the payload's budget) when the machine has more; the CPU figures include the back end's process.
 
 Printed: the real-time factor (flight time / wall time; target >= 3), the frame path's CPU time per frame
 (target <= one frame period), the frame latency p99 (target <= 50 ms; the time a replay as fast as possible

@@ -321,3 +321,52 @@ def test_a_compass_probe_turns_the_query_heading() -> None:
     (turned,), src = _headings(QueryJob(**{**job.__dict__, "compass_offset_deg": 20.0}), 0.0, 4)
     assert src is HeadingSource.COMPASS_PROBE
     assert math.degrees(math.remainder(plain - turned, 2 * math.pi)) == pytest.approx(20.0)
+
+
+def test_a_vio_restart_widens_the_std_and_no_look_alike_takes_the_fix_then() -> None:
+    """After a fix the VIO resets and its new window runs 60 % fast and 25 deg off for 10 s (its velocity and scale
+    are guesses until it tracks), while a displaced copy of the track answers the queries. The std must cover
+    the restart's error, and no single look-alike may move the wide fix: the fusion is never aligned and far off.
+    (Before: the std grew with the odometry's shortfall only, 0.3 m/s, while the error grew 6 m/s.)"""
+    from runtime.types import VioStatus
+
+    t, truth, p = _flight(1300)
+    fake = truth + np.array([300.0, 0.0])
+    f = Fusion(FusionConf(), STRIDE, CENTRE, 2000.0)
+    rng = np.random.default_rng(9)
+    R = rot_z(math.radians(25.0))
+    odo, err, sig, status = p[0].copy(), [], [], []
+    for i in range(len(t)):
+        step = p[i] - p[i - 1] if i else np.zeros(3)
+        restarting = 600 <= i < 700
+        if restarting:
+            step = 1.6 * (R @ step)
+        odo = odo + step
+        vs = VioStatus.RESET if i == 600 else VioStatus.INITIALISING if restarting else VioStatus.TRACKING
+        if i % 20 == 0:
+            f.on_retrieval(int(t[i] * 1e9), odo, *_registered(fake if 600 <= i < 900 else truth, rng, i))
+        st = f.on_vio(int(t[i] * 1e9), odo, vs)
+        err.append(float(np.linalg.norm(st.en_map - truth[i])))
+        sig.append(float(np.sqrt(np.trace(st.cov))))
+        status.append(st.status)
+    err_a, sig_a = np.array(err), np.array(sig)
+    aligned = np.array([s is FixStatus.ALIGNED for s in status])
+    assert aligned[:600].any() and aligned[590]  # the premise: fixed before the restart
+    assert err_a[700] > 40.0  # ... and the restart put the odometry far off
+    assert not (aligned & (err_a > np.maximum(3 * sig_a, 15.0))).any()
+    assert f.counts.restart_keyframes >= 4  # the look-alikes of the restart itself were not fused
+
+
+def test_one_keyframe_suffices_only_while_the_fix_is_narrow() -> None:
+    """The odds of a true observation against a look-alike anywhere on the map (the evidence model): a narrow
+    fix takes one agreeing keyframe; a fix whose std has grown to 200 m (on this 12.6 km2 map) does not, even
+    dead on its estimate (its density is then a look-alike's); the bound is the gate's probability."""
+    mon = _monitor()
+    c = mon.conf
+    assert mon.alone_suffices(np.array([3.0, -2.0]), 5.0**2 * np.eye(2))
+    assert not mon.alone_suffices(np.zeros(2), 200.0**2 * np.eye(2))
+    # where it flips: the density at which the odds equal gate_prob / (1 - gate_prob)
+    need = c.gate_prob / (1 - c.gate_prob) * c.outlier_prob / ((1 - c.outlier_prob) * mon.area)
+    sigma = math.sqrt(1.0 / (2 * math.pi * need))  # the std whose peak density is that
+    assert mon.alone_suffices(np.zeros(2), (0.99 * sigma) ** 2 * np.eye(2))
+    assert not mon.alone_suffices(np.zeros(2), (1.01 * sigma) ** 2 * np.eye(2))

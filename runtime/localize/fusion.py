@@ -72,6 +72,7 @@ class LostReason(enum.Enum):
     DISAGREEMENT = "alignment-disagreement"  # consecutive trusted window alignments off the EKF
     TAKEOVER = "takeover"  # a distinct hypothesis explains the evidence far better
     ODOMETRY_RESET = "odometry-reset"  # the odometry restarted in a new frame
+    WIDE = "too-wide"  # the fix's std grew until one keyframe cannot tell its place from a look-alike
 
 
 class Baseline(enum.Enum):
@@ -196,6 +197,7 @@ class FusionCounts:
     rejections: dict[str, int] = field(default_factory=lambda: {c.value: 0 for c in Corrector})
     strip_fixes: int = 0  # accepted strip matches fused
     strip_anchors: int = 0  # fixes earned by strip matches on different ground agreeing
+    restart_keyframes: int = 0  # VPR observations not fused: captured while the VIO restarted (no position)
 
 
 class Fusion:
@@ -239,10 +241,12 @@ class Fusion:
         self._held_m = 0.0
         self._vio_var0: float | None = None
         self._v_odom = np.zeros(2)  # odom velocity from tracked frames (distance flown while the odometry holds)
+        self._restarting = False  # the VIO reset and has not tracked since: its steps are not to be trusted
         self._cum = 0.0  # blind variance accrued over the flight; _cum_hist its history, _cum_base before it
         self._cum_hist: deque[tuple[int, float]] = deque(maxlen=max(int(conf.blind.history), 2))
         self._cum_base = 0.0
         self._blind_spans: deque[list[int]] = deque(maxlen=256)  # [start, end] capture-time spans, bounded
+        self._restart_spans: deque[list[int]] = deque(maxlen=256)  # the same, from a VIO reset to tracking again
         # The measured drift fraction (DriftConf): the previous registration fix and the recent pair samples.
         self._last_fix: tuple[int, F64, F64, F64] | None = None
         self._drift_samples: deque[float] = deque(maxlen=max(int(conf.drift.window), 1))
@@ -332,11 +336,17 @@ class Fusion:
             # a restarted VIO drifts differently (its scale is young): its drift is measured afresh
             self._drift_samples.clear()
             self._last_fix = None
+        restarting = (self._restarting or vs is VioStatus.RESET) and not visual
+        if restarting and not self._restarting:
+            self._restart_spans.append([t_ns, t_ns])
+        elif restarting:
+            self._restart_spans[-1][1] = t_ns
+        self._restarting = restarting
         if visual and dt > 0.0:
             self._v_odom = 0.7 * self._v_odom + 0.3 * d[:2] / dt
         # A resetting or re-initialising VIO reports placeholder covariances (1e2, 1e6), not its uncertainty.
         vio_cov = cov_odom if vs in (VioStatus.TRACKING, VioStatus.DEGRADED) else None
-        inc = self._accrue_blind(t_ns, dt, visual, float(np.linalg.norm(d[:2])), vio_cov)
+        inc = self._accrue_blind(t_ns, dt, visual, d[:2], vio_cov)
         self._t_frame = t_ns
         if self.baseline is Baseline.VPR_ONLY:
             return self._vpr_only_state(t_ns)
@@ -379,12 +389,16 @@ class Fusion:
         return sum((J for t, J in self._jumps if t > t_ns), np.zeros(3))
 
     # --- time without visual tracking ---------------------------------------------------------------------
-    def _accrue_blind(self, t_ns: int, dt: float, visual: bool, step_m: float, cov_odom: F64 | None) -> float:
+    def _accrue_blind(self, t_ns: int, dt: float, visual: bool, step: F64, cov_odom: F64 | None) -> float:
         """Variance to add for this frame (0 while tracked); bookkeeping of the blind drift history.
 
-        ``step_m``: the odometry's horizontal step this frame. Motion the odometry misses while blind (it
-        holds its pose through an IMU gap, or restarts from a placeholder) is the shortfall against the
-        last tracked speed, counted in full as error; an IMU-only step at that speed adds nothing there."""
+        ``step``: the odometry's horizontal step this frame. Motion the odometry misses while blind (it
+        holds its pose through an IMU gap) is the shortfall against the last tracked speed, counted in full as
+        error; an IMU-only step at that speed adds nothing there. After a reset, until the VIO tracks again,
+        every step's difference from the last tracked velocity counts in full: the restarting window's velocity
+        and scale are its guesses. Measured on the independent Autzen flight, whose VIO reset after a 5 g
+        manoeuvre: its restarting steps ran at 0.5-31 m/s against the drone's 10 m/s, the error grew 4 m/s, and
+        the shortfall alone grew the std by 2.5 m/s (error 44 m at 16.8 m std three seconds later)."""
         vio_var = _horizontal_var(cov_odom)
         if visual:
             self._t_visual, self._blind_var, self._held_m, self._vio_var0 = t_ns, 0.0, 0.0, vio_var
@@ -393,7 +407,10 @@ class Fusion:
             return 0.0
         b = self.conf.blind
         self.counts.blind_frames += 1
-        self._held_m += max(float(np.linalg.norm(self._v_odom)) * dt - step_m, 0.0)
+        if self._restarting:
+            self._held_m += float(np.linalg.norm(np.asarray(step, float) - self._v_odom * dt))
+        else:
+            self._held_m += max(float(np.linalg.norm(self._v_odom)) * dt - float(np.linalg.norm(step)), 0.0)
         var = blind_std((t_ns - self._t_visual) * 1e-9, b.vel_sigma_mps, b.acc_sigma_mps2, self._held_m) ** 2
         if vio_var is not None and self._vio_var0 is not None:
             var = max(var, vio_var - self._vio_var0)
@@ -421,6 +438,13 @@ class Fusion:
     def blind_var_since(self, t_ns: int) -> float:
         """Odometry drift variance (m^2, isotropic) accrued without visual tracking since ``t_ns``."""
         return self._cum - self._cum_at(t_ns)
+
+    def _restarting_at(self, t_ns: int) -> bool:
+        """Whether the VIO was restarting at ``t_ns`` (a keyframe captured after the last frame, the restart still
+        on, counts: the frame's odometry comes after its keyframe's query in a replay)."""
+        if self._restarting and self._restart_spans and t_ns >= self._restart_spans[-1][0]:
+            return True
+        return any(a <= t_ns <= b for a, b in self._restart_spans)
 
     def _blind_at(self, t_ns: int) -> bool:
         return any(a <= t_ns <= b for a, b in self._blind_spans)
@@ -525,6 +549,14 @@ class Fusion:
                 self.first_fix_ns = t_capture_ns
             return obs
         if self.baseline is Baseline.VIO_IP:
+            return obs
+        if self._restarting_at(int(t_capture_ns)):
+            # Where a restarting VIO put the keyframe is its new window's guess (velocity and scale not yet
+            # checked against the flow), and the filter's std has grown with it: a look-alike hundreds of metres
+            # off then passes the update's gate. Measured on the independent Autzen flight's replay with a
+            # displaced copy of the true track on its last keyframes, just after a VIO reset: fused, they moved
+            # the fix 286 m, for 1 s under a std that did not cover it.
+            self.counts.restart_keyframes += 1
             return obs
         q, C, kind = obs.en_map, obs.cov, Corrector.INSTANT
         if registered is not None and self.baseline is Baseline.FULL:
@@ -747,6 +779,8 @@ class Fusion:
         shared = min((self.drift_frac * float(np.linalg.norm(d[:2]))) ** 2, self.ekf.drift_var())
         R_own, common = R - shared * np.eye(2), self.blind_var_since(t_capture_ns) + shared
         innovation = self.ekf.innovation(z, R_own, common)
+        if not self._alone(kind, t_capture_ns, R, innovation):
+            return False
         res = self.ekf.update(z, R_own, gated=True, common_var=common)
         self._count(kind, res.accepted)
         if (self.conf.integrity.enabled and self.status is FixStatus.ALIGNED and kind is not Corrector.ANCHORED
@@ -771,6 +805,24 @@ class Fusion:
                     self.window.clear()
                     self.window.extend(kept)
         return res.accepted
+
+    def _alone(self, kind: Corrector, t_capture_ns: int, R: F64, innovation: tuple[F64, F64]) -> bool:
+        """Whether the fix may take this keyframe's observation: always, unless its std has grown wider than the
+        observation's and so wide that one keyframe is no longer a true observation with the gate's probability
+        (:meth:`IntegrityMonitor.alone_suffices`). Then the fix is in doubt (``lost``, reason ``too-wide``) and is
+        earned again like the first: by several keyframes, over distance, with a margin over any rival. Why not
+        two agreeing keyframes instead: a displaced copy of the track (a systematic confusion) agrees with
+        itself. Measured on the independent Autzen flight's replay with such a copy on its last two keyframes,
+        just after a VIO restart had grown the std to 100 m: fused as a pair, they moved the fix 239 m under a
+        30 m std."""
+        if not (self.conf.integrity.enabled and self.status is FixStatus.ALIGNED and kind is not Corrector.ANCHORED):
+            return True
+        assert self.ekf is not None
+        wide = float(np.linalg.eigvalsh(self.ekf.P)[-1]) > float(np.linalg.eigvalsh(np.asarray(R, float))[-1])
+        if not wide or self.integrity.alone_suffices(*innovation):
+            return True
+        self._declare_lost(int(t_capture_ns), LostReason.WIDE)
+        return False
 
     def _monitor(self, nu: F64, S: F64, t_capture_ns: int) -> bool:
         """The integrity monitor's verdict on a keyframe's innovation; True when it put the fix in doubt

@@ -520,6 +520,21 @@ class IntegrityMonitor:
         res = q - (p @ _rot(yaw).T + t)
         h.alignment = replace(h.alignment, yaw=float(yaw), t=t, cov=fit_covariance(p, C, yaw, res, np.ones(len(p))))
 
+    def alone_suffices(self, nu: F64, S: F64) -> bool:
+        """Whether one keyframe's innovation ``nu`` (covariance ``S``) against the fix is a true observation with
+        the gate's probability under the evidence model (module docstring): odds ``(1 - eps) N(nu; 0, S) A / eps``
+        of at least ``gate_prob / (1 - gate_prob)``. A wide ``S`` (the filter's std grown over a blind stretch or
+        a VIO restart) spreads the density until a look-alike hundreds of metres off is about as likely as the
+        truth: one keyframe then does not suffice, two that agree do."""
+        c = self.conf
+        S = np.asarray(S, float)
+        det = float(np.linalg.det(S))
+        if not det > 0.0:
+            return True
+        dens = math.exp(-0.5 * float(nu @ np.linalg.solve(S, nu))) / (2.0 * math.pi * math.sqrt(det))
+        odds = (1.0 - c.outlier_prob) * dens * self.area / c.outlier_prob
+        return odds >= c.gate_prob / (1.0 - c.gate_prob)
+
     def _score(self, h: Hypothesis) -> None:
         c = self.conf
         if not self.evidence:
