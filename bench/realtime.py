@@ -165,7 +165,8 @@ def table(r: dict[str, Any], label: str) -> str:
              f"| ATE mean from the first fix | {r['ate_mean_m']:.2f} m | <= 15 m | {r['ate_mean_m'] / 15:.2f} |",
              "", *profile(doc, r["frames"])]
     lines += ["", f"keyframes submitted {c['keyframes_submitted']}, dropped {c['keyframes_dropped']}, "
-              f"late frames {c['late_frames']}, VIO resets {c['vio_resets']}; load average "
+              f"late frames {c['late_frames']}, VIO resets {c['vio_resets']}, keyframes that waited for the VIO back "
+              f"end {doc.get('vio_backend_waits')}; load average "
               f"{'/'.join(f'{x:.2f}' for x in r['load'][0])} before, "
               f"{'/'.join(f'{x:.2f}' for x in r['load'][1])} after"]
     st = c.get("strip") or {}

@@ -282,13 +282,18 @@ def start_report(rc: RunConf, inputs: Any, spec: Any, source: Any, pack: Any, od
 
 
 def vio_counts(odometry: Any) -> dict[str, int]:
-    """The VIO's own counts (a recorded odometry has none): keyframes whose frame waited for the back end's
-    process (the machine slower than a keyframe interval), and back end processes started again."""
+    """The VIO's own counts (a recorded odometry has none): back end processes started again (each one a reset)."""
     vio = getattr(odometry, "vio", None)
     if vio is None:
         return {}
-    return {"vio_backend_waits": vio.stats.backend_waits,
-            "vio_backend_restarts": int(getattr(vio.backend, "restarts", 0))}
+    return {"vio_backend_restarts": int(getattr(vio.backend, "restarts", 0))}
+
+
+def vio_waits(odometry: Any) -> int | None:
+    """Keyframes whose frame waited for the back end's process (the machine slower than a keyframe interval): a
+    figure of the machine, beside the timings, not a count of the result (None: no such VIO)."""
+    vio = getattr(odometry, "vio", None)
+    return None if vio is None else int(vio.stats.backend_waits)
 
 
 def finish_report(doc: dict[str, Any], loop: FrameLoop, inputs: Any, spec: Any,
@@ -323,6 +328,7 @@ def finish_report(doc: dict[str, Any], loop: FrameLoop, inputs: Any, spec: Any,
         first_fix_s=(st.fusion.first_fix_ns - st.t0) * 1e-9 if st.fusion.first_fix_ns is not None else None,
         timings=timings,  # wall time per stage; cpu_timings: the CPU time of the thread that ran it
         cpu_timings=cpu_timings,
+        vio_backend_waits=vio_waits(loop.odometry),
         counts={
             "frames": c.frames - c.gap_rows, "retrievals": c.retrievals, "filtered_out": c.filtered_out,
             "alignments": c.alignments, "trusted_alignments": c.trusted_alignments, "reanchors": c.reanchors,
