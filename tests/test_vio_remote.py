@@ -86,3 +86,20 @@ def test_a_back_end_process_that_dies_is_started_again_through_a_reset(texture, 
     # the odometry frame stays continuous over the restart: no jump beyond the motion between frames
     steps = [float(np.linalg.norm(b[1] - a[1])) for a, b in zip(rows, rows[1:], strict=False) if a[0] * 1e-9 > 4.0]
     assert max(steps) < 2.0
+
+
+def test_the_child_ends_with_its_owner_and_ignores_the_stop_signals() -> None:
+    """``systemctl stop`` signals the whole group: the child stays for the parent to finish its outputs, and ends
+    when the estimator owning it is closed or dropped (its pipe closes)."""
+    import gc
+
+    rb = RemoteBackend(camera(), make_conf("default"))
+    kf = rb.start(0, np.eye(4), np.zeros(3), 1.0, 0.02, np.zeros(3), -50.0)
+    assert kf.index == 0 and rb.started and rb.z_ground == -50.0
+    proc = rb._proc
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        os.kill(proc.pid, sig)
+    assert rb.start(0, np.eye(4), np.zeros(3), 1.0, 0.02, np.zeros(3), -40.0).index == 0  # still serving
+    del rb
+    gc.collect()
+    assert proc.wait(timeout=10) == 0

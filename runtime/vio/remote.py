@@ -251,8 +251,10 @@ class _Duplex:
 
 
 if __name__ == "__main__":
-    # the parent handles Ctrl-C (a live run then finishes its outputs); the child ends when its pipe closes
+    # Ctrl-C and systemctl stop (SIGTERM to the whole group) are the parent's: a live run finishes its outputs,
+    # and the child ends when its pipe closes (the parent's close, or its exit however it ends)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     from runtime.vio import remote  # the module by its name: the replies' classes must pickle as runtime.vio.remote's
 
     remote.serve(remote._Duplex(Connection(int(sys.argv[1]), writable=False),
