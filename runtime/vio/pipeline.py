@@ -31,7 +31,7 @@ The output is never NaN: every estimate is checked before it is returned.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -357,8 +357,14 @@ class VioEstimator:
         if not isinstance(self.backend, RemoteBackend):
             with self.clock("backend"):
                 return self.backend.add_keyframe(t_ns, self._pim, tracks, rng, baro_z)
+        pim, backend = self._pim, self.backend
+        return self._waited(lambda: backend.add_keyframe(t_ns, pim, tracks, rng, baro_z))
+
+    def _waited(self, call: Callable[[], KfState]) -> KfState:
+        """A keyframe's state from the back end process, waited for; its stage time is the child's own."""
+        assert isinstance(self.backend, RemoteBackend)
         with self.clock("backend.wait"):
-            kf = self.backend.add_keyframe(t_ns, self._pim, tracks, rng, baro_z)
+            kf = call()
         self.clock.add("backend", self.backend.last_cpu_s, self.backend.last_wall_s)
         return kf
 
@@ -383,10 +389,7 @@ class VioEstimator:
         sub, self._submitted = self._submitted, None
         if not self.backend.ready():
             self.stats.backend_waits += 1
-        with self.clock("backend.wait"):
-            kf = self.backend.collect()
-        self.clock.add("backend", self.backend.last_cpu_s, self.backend.last_wall_s)
-        self._keyframe_done(kf, sub.image, sub.frames)
+        self._keyframe_done(self._waited(self.backend.collect), sub.image, sub.frames)
 
     def _status(self, kf: KfState, degraded: bool) -> VioStatus:
         index = self._submitted.index if self._submitted is not None else kf.index  # the newest keyframe's

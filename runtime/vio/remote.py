@@ -134,11 +134,6 @@ class RemoteBackend:
     def ground_chain(self) -> bool:
         return self._ground
 
-    @property
-    def in_flight(self) -> bool:
-        """Whether a submitted keyframe has not been collected yet."""
-        return self._in_flight
-
     # --- calls ----------------------------------------------------------------------------------------
     def start(self, *args: Any, **kwargs: Any) -> KfState:
         self.discard()
