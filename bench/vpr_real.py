@@ -117,8 +117,10 @@ class Query:
     heading_deg: float
 
 
-def naip_queries(path: Path, n: int, seed: int, north_up: bool = False) -> list[Query]:
-    """``n`` views of ``path``: 600 m squares at random centres and headings, bilinear from bands 1-3."""
+def naip_queries(path: Path, n: int, seed: int, north_up: bool = False, side_m: float = float(TILE["footprint_m"]),
+                 px: int = int(TILE["tile_px"])) -> list[Query]:
+    """``n`` views of ``path``: ``side_m`` squares (``px`` pixels) at random centres and headings, bilinear from
+    bands 1-3."""
     import cv2
     import rasterio
 
@@ -129,7 +131,6 @@ def naip_queries(path: Path, n: int, seed: int, north_up: bool = False) -> list[
         src = np.ascontiguousarray(np.moveaxis(ds.read(list(info.rgb)), 0, -1))
         a, _, c, _, e_, f = tuple(ds.transform)[:6]
     rng = np.random.default_rng(seed)
-    side_m, px = TILE["footprint_m"], int(TILE["tile_px"])
     half = side_m / math.sqrt(2)  # any heading keeps the whole view inside the raster
     x0, x1 = c + half + a, c + a * src.shape[1] - half - a
     y1, y0 = f - half + e_, f + e_ * src.shape[0] + half - e_

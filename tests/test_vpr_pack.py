@@ -287,3 +287,32 @@ def test_stage_commands_with_pca_and_hnsw(brighton_ortho: Path, tmp_path: Path) 
     assert res.exit_code == 0 and "describe: up to date" in res.output and "index: up to date" in res.output
     res = runner.invoke(mapbuild_app, ["describe", str(tmp_path / "absent.fpack")])
     assert res.exit_code == 2
+
+
+def test_a_large_exact_index_holds_float16_and_finds_the_same(brighton_pack: Path,
+                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    """Over the float32 limit the exact index holds the (float16-stored) descriptors in float16: half the memory,
+    the same ranking and the same cosines to float32 rounding."""
+    import faiss
+
+    from runtime.vpr import index as vindex
+
+    small = Retriever.from_pack(brighton_pack)
+    monkeypatch.setattr(vindex, "EXACT_F32_BYTES", 0)
+    half = Retriever.from_pack(brighton_pack)
+    assert isinstance(half.index, faiss.IndexScalarQuantizer) and isinstance(small.index, faiss.IndexFlatIP)
+    n, d = small.index.ntotal, small.index.d
+    assert vindex.exact_index_bytes(n, d) == n * d * 2
+    q = np.asarray(MapPack.open(brighton_pack).load("vpr/descriptors")[:3], np.float32)
+    q += np.random.default_rng(0).normal(0, 0.01, q.shape).astype(np.float32)
+    (ia, sa), (ib, sb) = small.search(q, n), half.search(q, n)
+    assert np.array_equal(ia, ib) and np.allclose(sa, sb, atol=1e-5)
+
+
+def test_a_pack_over_the_memory_budget_is_refused_naming_the_option(brighton_pack: Path) -> None:
+    from runtime.errors import ConfigError
+
+    with pytest.raises(ConfigError) as err:
+        Retriever.from_pack(brighton_pack, memory_mb=1.0)
+    assert err.value.option == "vpr.memory_mb" and "MB" in str(err.value)
+    assert Retriever.from_pack(brighton_pack, memory_mb=2048.0).index.ntotal > 0

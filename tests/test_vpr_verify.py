@@ -17,7 +17,14 @@ from runtime.cli import app
 from runtime.vpr.mosaic import reference_from_tiles
 from runtime.vpr.prepare import PreparedView
 from runtime.vpr.retrieval import Retriever
-from runtime.vpr.verify import Verification, VerifyConf, cell_correlation, orientation_field, rerank
+from runtime.vpr.verify import (
+    Verification,
+    VerifyConf,
+    cell_correlation,
+    cell_placements,
+    orientation_field,
+    rerank,
+)
 
 NAIP = "naip_multitemporal/m_4709963_se_14_1_{}.tif"
 TILE = {"stride_m": 400.0, "footprint_m": 600.0, "tile_px": 120}
@@ -280,3 +287,89 @@ def test_unusable_verification_settings_are_refused_by_name(setting: str, value:
     with pytest.raises(ConfigError) as err:
         resolve_run_conf({"vpr": {"verify": {setting: value}}})
     assert f"vpr.verify.{setting}" in str(err.value)
+
+
+# --- the block screen (runtime.vpr.screen) --------------------------------------------------------------
+def test_map_windows_are_the_whole_map_downsample_pixel_for_pixel(pack_2018: Path) -> None:
+    """A window of the working raster, anywhere (also past the map's edge), holds exactly what one INTER_AREA
+    downsample of the whole stored overview holds there: blocks of a large map line up without seams."""
+    from runtime.pack import MapPack
+    from runtime.vpr.mosaic import downsample_reference
+    from runtime.vpr.overview import overview_image, stored_overview
+    from runtime.vpr.screen import MapRaster
+
+    pack = MapPack.open(pack_2018)
+    stored = stored_overview(pack)
+    assert stored is not None
+    rng = np.random.default_rng(3)
+    for tile_px in (40, 33, 24):
+        m = float(pack.grid.footprint_m) / tile_px
+        whole = downsample_reference(stored, m)
+        raster = MapRaster(overview_image(pack, m), m)
+        assert raster.shape == whole.image.shape[:2]
+        H, W = raster.shape
+        for _ in range(6):
+            x0, y0 = int(rng.integers(-20, W - 10)), int(rng.integers(-20, H - 10))
+            w, h = int(rng.integers(5, 90)), int(rng.integers(5, 90))
+            img, valid = raster.window(x0, y0, w, h)
+            ys, xs = np.arange(y0, y0 + h), np.arange(x0, x0 + w)
+            inside = ((ys >= 0) & (ys < H))[:, None] & ((xs >= 0) & (xs < W))[None, :]
+            sub = np.s_[max(0, y0): y0 + h, max(0, x0): x0 + w]
+            assert np.array_equal(img[inside].reshape(-1, 3), whole.image[sub].reshape(-1, 3))
+            assert np.array_equal(valid[inside], whole.valid[sub].ravel())
+            assert not valid[~inside].any() and not img[~inside].any()
+
+
+@pytest.mark.parametrize("block_px", [128, 200])
+def test_the_screen_in_blocks_scores_like_one_block_of_the_whole_map(
+        pack_2018: Path, raster_2020: tuple, block_px: int) -> None:
+    """Many small blocks (each with its own spectra) give every tile the score one block of the whole map gives,
+    and the same best peak anywhere; a request for a region's tiles scores them alike from fewer pixels."""
+    from runtime.vpr.screen import MapScreen
+
+    r = Retriever.from_pack(pack_2018)
+    v = r.verifier
+    t = r.pack.tiles
+    for e, n, h in _places(r, 3):
+        view = r.prepare(_view(raster_2020, e, n, h), heading_deg=h)
+        work = v._work(view, coarse=True)
+        assert work is not None
+        one = v._map_screen(work)
+        many = MapScreen(one.raster, one.blur_px, one.pad, orientation_field, block_px=block_px)
+        cells = one.raster.en_to_px(np.c_[t.easting, t.northing]) + one.pad
+        lo, hi = cell_placements(cells, work.nadir, work.half_px)
+        whole = one.cell_scores(work.fields, lo, hi)
+        blocks = many.cell_scores(work.fields, lo, hi)
+        assert len(many.blocks((0, 0, *one.placement_shape(*work.shape)[::-1]), work.shape)) > 1
+        assert np.allclose(whole, blocks, atol=2e-4)
+        assert np.allclose(one.peaks(work.fields), many.peaks(work.fields), atol=2e-4)
+        near = np.flatnonzero(np.hypot(t.easting - e, t.northing - n) <= 900.0)
+        before = many.blocks_made
+        regional = MapScreen(one.raster, one.blur_px, one.pad, orientation_field, block_px=256)
+        part = regional.cell_scores(work.fields, lo[near], hi[near])
+        assert np.allclose(part, whole[near], atol=2e-4)
+        (blk,) = regional.blocks((int(lo[near, 0].min()), int(lo[near, 1].min()), int(hi[near, 0].max()) + 1,
+                                  int(hi[near, 1].max()) + 1), work.shape)
+        assert blk.shape[0] * blk.shape[1] < one.mpx * 1e6 / 2
+        assert many.blocks_made == before  # the blocks' spectra were kept, not made again
+
+
+def test_the_block_cache_is_bounded_and_the_heading_search_by_the_map_size(pack_2018: Path,
+                                                                          raster_2020: tuple) -> None:
+    from runtime.vpr.screen import MapScreen
+    from runtime.vpr.verify import Verifier
+
+    r = Retriever.from_pack(pack_2018)
+    e, n, h = _places(r, 1)[0]
+    view = r.prepare(_view(raster_2020, e, n, h), heading_deg=h)
+    work = r.verifier._work(view, coarse=True)
+    assert work is not None
+    one = r.verifier._map_screen(work)
+    small = MapScreen(one.raster, one.blur_px, one.pad, orientation_field, block_px=128, cache_mb=0.2)
+    small.peaks(work.fields)
+    made = small.blocks_made
+    small.peaks(work.fields)
+    assert small.blocks_made == 2 * made and len(small._cache) < made  # nothing kept beyond the budget
+    mpx = r.verifier._map_mpx(VerifyConf().coarse_view_px)
+    assert Verifier(r.pack, VerifyConf(heading_search_mpx=mpx * 1.01)).searches_heading
+    assert not Verifier(r.pack, VerifyConf(heading_search_mpx=mpx * 0.99)).searches_heading

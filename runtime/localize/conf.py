@@ -88,6 +88,10 @@ class VprRunConf:
     exact_index: bool = False  # search the descriptors exhaustively even where the pack has an approximate index
     # spatial verification of the VLAD shortlist when the heading is known (runtime.vpr.verify; beyond the paper)
     verify: VerifyConf = field(default_factory=VerifyConf)
+    # what the search may hold (the index and the screen's block cache), MB: a pack over it is refused at
+    # start, naming this option. 2 GB: a drone computer's share for the map (a 100 km^2 map of the default
+    # preset needs about 1.3 GB)
+    memory_mb: float = 2048.0
 
 
 @dataclass(frozen=True)

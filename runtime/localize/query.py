@@ -176,7 +176,7 @@ def make_query(pack: Any, flight: Any, conf: PipelineConf | RunConf) -> Callable
 
         onnx = open_for_pack(conf.onnx_model, pack)
     retriever = Retriever.from_pack(pack, extractor=onnx, threads=vpr.threads, exact=vpr.exact_index,
-                                    verify=vpr.verify)
+                                    verify=vpr.verify, memory_mb=vpr.memory_mb)
     region = RegionSearch(retriever.index, pack.grid, pack.tiles, conf.region)
     use_reg = conf.registration and conf.baseline is Baseline.FULL and can_register(pack)
     n_rot = max(1, int(retriever.conf.query.n_rotations))

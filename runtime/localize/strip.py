@@ -43,7 +43,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from runtime.localize.alignment import Alignment
-from runtime.vpr.mosaic import Reference
 
 F64 = NDArray[np.float64]
 U8 = NDArray[np.uint8]
@@ -341,8 +340,7 @@ class StripMatcher:
         self.pack = pack
         self.conf = conf
         self._specs: dict[int, Any] = {}  # by padding
-        self._ref: Reference | None = None
-        self._field: Any = None
+        self._raster: Any = None
         self.refused: str | None = None  # why the matcher is off (a map too large), once known
 
     def match(self, strip: Strip, yaw_deg: float | None = None, range_deg: float | None = None) -> StripMatch | None:
@@ -374,7 +372,7 @@ class StripMatcher:
             if far or abs(_wrap_deg(yaw - best[1])) > c.distinct_steps * c.step_deg:
                 runner = max(runner, sc)
         scale = self._scale_check(spec, strip, px_new, best[0], best[1])
-        en = spec.ref.px_to_en(best[2] - spec.pad)[0]
+        en = spec.raster.px_to_en(best[2] - spec.pad)[0]
         ratio = best[0] / runner if runner > 0 else math.inf  # of the search's own peaks: what was calibrated
         sigma = c.sigma_px * c.m_per_px
         return StripMatch(
@@ -419,12 +417,13 @@ class StripMatcher:
         return best[1]
 
     def _spectrum(self, strip: Strip) -> Any:
-        """The map's orientation-field spectrum, padded by half the strip's diagonal (a turned strip fits in its
-        diagonal; placements read are those with the strip's centre on the map, half of it off at most), in
-        steps of 32 px so that a flight needs one or two; None (and :attr:`refused` set) when the largest the
-        window can need exceeds ``max_map_mpx``."""
-        from runtime.vpr.overview import overview_at
-        from runtime.vpr.verify import _MapSpectrum, _padded, orientation_field
+        """The map's block screen (:class:`runtime.vpr.screen.MapScreen`) at ``m_per_px``, padded by half the
+        strip's diagonal (a turned strip fits in its diagonal; placements read are those with the strip's centre
+        on the map, half of it off at most), in steps of 32 px so that a flight needs one or two; None (and
+        :attr:`refused` set) when the largest the window can need exceeds ``max_map_mpx``."""
+        from runtime.vpr.overview import overview_image
+        from runtime.vpr.screen import MapRaster, MapScreen
+        from runtime.vpr.verify import orientation_field
 
         if self.refused is not None:
             return None
@@ -442,31 +441,15 @@ class StripMatcher:
             return None
         pad = 32 * math.ceil((0.5 * math.hypot(*strip.valid.shape) + 2) / 32)
         if pad not in self._specs:
-            if self._ref is None:
-                self._ref = overview_at(self.pack, c.m_per_px)
-                self._field = orientation_field(self._ref.image, self._ref.valid, c.blur_px)[0]
+            if self._raster is None:
+                self._raster = MapRaster(overview_image(self.pack, c.m_per_px), c.m_per_px)
             while len(self._specs) >= 2:
                 self._specs.pop(next(iter(self._specs)))
-            self._specs[pad] = _MapSpectrum(self._ref, _padded(self._field, pad, pad), pad)
+            # one block of the whole padded map: the matcher searches the whole surface (max_map_mpx bounds it)
+            side = int(max(self._raster.shape)) + 2 * pad + 2 * int(worst) + 64
+            self._specs[pad] = MapScreen(self._raster, c.blur_px, pad, orientation_field, block_px=side,
+                                         cache_mb=float("inf"))
         return self._specs[pad]
-        from runtime.vpr.overview import overview_at
-        from runtime.vpr.verify import _MapSpectrum, _padded, orientation_field
-
-        c = self.conf
-        self._pad = int(math.ceil(math.sqrt(2.0) * (c.window_m / c.m_per_px + strip.view_px))) + 2
-        e0, n0, e1, n1 = self.pack.bounds
-        mpx = ((e1 - e0) / c.m_per_px + 2 * self._pad) * ((n1 - n0) / c.m_per_px + 2 * self._pad) / 1e6
-        if mpx > c.max_map_mpx:
-            self.refused = (
-                f"the map at {c.m_per_px} m/px padded for the strip is {mpx:.1f} Mpx, over "
-                f"pipeline.strip.max_map_mpx {c.max_map_mpx}"
-            )
-            log.warning("strip matching off: %s", self.refused)
-            return None
-        ref: Reference = overview_at(self.pack, c.m_per_px)
-        field = _padded(orientation_field(ref.image, ref.valid, c.blur_px)[0], self._pad, self._pad)
-        self._spec = _MapSpectrum(ref, field, self._pad)
-        return self._spec
 
 
 class StripTracker:

@@ -79,6 +79,32 @@ def build_index(x: NDArray[np.floating], conf: IndexConf) -> faiss.Index:
     return index
 
 
+# an exact index over more float32 bytes than this holds the vectors in float16 instead: the pack stores its
+# descriptors in float16 (VprConf.float16), so nothing is lost, and a 100 km^2 map of 8192-D VLAD (62,500
+# tiles) needs 1 GB instead of 2
+EXACT_F32_BYTES = 512 << 20
+_ADD_ROWS = 8192  # rows converted and added at a time: bounded peak memory beside the stored array
+
+
+def exact_index(x: NDArray[np.floating]) -> faiss.Index:
+    """Exact inner-product search over the rows of ``x``: ``IndexFlatIP`` (float32, BLAS), or over
+    :data:`EXACT_F32_BYTES` a float16 ``IndexScalarQuantizer`` (the same scores on float16 descriptors)."""
+    n, d = x.shape
+    index: faiss.Index
+    if n * d * 4 <= EXACT_F32_BYTES:
+        index = faiss.IndexFlatIP(d)
+    else:
+        index = faiss.IndexScalarQuantizer(d, faiss.ScalarQuantizer.QT_fp16, faiss.METRIC_INNER_PRODUCT)
+    for i in range(0, n, _ADD_ROWS):
+        index.add(np.ascontiguousarray(x[i: i + _ADD_ROWS], dtype=np.float32))
+    return index
+
+
+def exact_index_bytes(n: int, d: int) -> int:
+    """What :func:`exact_index` holds for ``n`` vectors of dimension ``d``."""
+    return n * d * (4 if n * d * 4 <= EXACT_F32_BYTES else 2)
+
+
 def _divisor_near(d: int, target: int) -> int:
     divs = [k for k in range(1, d + 1) if d % k == 0]
     return min(divs, key=lambda k: (abs(k - target), k))

@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 
 from runtime.pack.format import TILE_THUMBS
 from runtime.vpr.mosaic import Reference, data_mask, downsample_reference, reference_from_tiles
+from runtime.vpr.screen import MapImage
 
 log = logging.getLogger(__name__)
 
@@ -71,6 +72,25 @@ def stored_overview(pack: Any) -> Reference | None:
                      np.asarray(s["nw_en"], float))
 
 
+# stored overviews up to this size are read whole and checked against their hash; larger ones (maps of tens
+# of km^2) are read by window as the screen needs them (``mapbuild validate`` checks every chunk)
+WHOLE_READ_BYTES = 64 << 20
+
+
+def overview_image(pack: Any, m_per_px: float) -> MapImage:
+    """The map image the screen (:class:`runtime.vpr.screen.MapRaster`) reads to work at ``m_per_px``: the
+    stored overview when it is at least that fine (read whole when small, by window when large), else a mosaic
+    of the tiles at that resolution made now (slow; logged once, as :func:`overview_at`)."""
+    st = pack.manifest["stages"].get(OVERVIEW_STAGE)
+    if st is not None and pack.has_array(OVERVIEW_ARRAY) and float(st["summary"]["m_per_px"]) <= m_per_px * 1.001:
+        arr = pack.array(OVERVIEW_ARRAY)
+        nbytes = int(np.prod(arr.shape))
+        data = pack.load(OVERVIEW_ARRAY) if nbytes <= WHOLE_READ_BYTES else arr
+        return MapImage(data, np.asarray(st["summary"]["nw_en"], float), float(st["summary"]["m_per_px"]))
+    ref = overview_at(pack, m_per_px)
+    return MapImage(ref.image, ref.nw_en, ref.m_per_px)
+
+
 def overview_at(pack: Any, m_per_px: float, stored: Reference | None = None) -> Reference:
     """The whole map at ``m_per_px`` (or finer by less than a thousandth): the stored mosaic downsampled,
     or, when the pack has none fine enough, a mosaic of its tiles made now (slow; logged once)."""
@@ -84,5 +104,5 @@ def overview_at(pack: Any, m_per_px: float, stored: Reference | None = None) -> 
     return mosaic_from_tiles(pack, tile_px)
 
 
-__all__ = ["OVERVIEW_ARRAY", "OVERVIEW_STAGE", "OVERVIEW_TILE_PX", "mosaic_from_tiles", "overview_at",
+__all__ = ["OVERVIEW_ARRAY", "OVERVIEW_STAGE", "OVERVIEW_TILE_PX", "mosaic_from_tiles", "overview_at", "overview_image",
            "shrunk_tile", "stored_overview"]

@@ -33,7 +33,7 @@ from runtime.vpr import index as vindex
 from runtime.vpr.conf import VprConf, conf_from_dict
 from runtime.vpr.pca import Pca
 from runtime.vpr.prepare import PreparedView, ViewCentre, prepare_view
-from runtime.vpr.verify import HeadingFound, Verified, Verifier, VerifyConf, rerank
+from runtime.vpr.verify import HeadingFound, Verification, Verified, Verifier, VerifyConf, rerank
 from runtime.vpr.vlad import vlad
 
 F32 = NDArray[np.float32]
@@ -134,6 +134,7 @@ class Retriever:
         exact: bool = False,
         compile: bool | None = None,
         verify: VerifyConf | None = None,
+        memory_mb: float | None = None,
     ) -> Retriever:
         """Load from a :class:`runtime.pack.MapPack` (or its path). ``extractor`` overrides the pack's own
         (it must have the same identity); ``precision``/``compile`` tune the pack's own; ``threads`` is recorded
@@ -177,13 +178,16 @@ class Retriever:
                     hint="rerun `mapbuild describe PACK --overwrite`",
                 )
         ist = pack.stages.get("index")
-        if not exact and ist is not None and pack.has_blob(INDEX_BLOB):
+        vc = verify or VerifyConf()
+        approximate = not exact and ist is not None and pack.has_blob(INDEX_BLOB)
+        if memory_mb is not None:
+            check_memory(pack, approximate, vc, memory_mb)
+        if approximate:
             index = vindex.deserialize(pack.blob(INDEX_BLOB), conf_from_dict(vindex.IndexConf, ist["index"]))
         else:
             # Only the exact index needs the descriptors in RAM (an approximate one holds its own codes).
-            desc = np.asarray(pack.load(DESC_ARRAY), dtype=np.float32)
-            index = vindex.build_index(desc, vindex.IndexConf())
-        return cls(pack, conf, extractor, centres, pca, index, verify)
+            index = vindex.exact_index(pack.load(DESC_ARRAY))
+        return cls(pack, conf, extractor, centres, pca, index, vc)
 
     # --- per query -----------------------------------------------------------------------------------
     @property
@@ -292,6 +296,27 @@ class Retriever:
         return tile_ids[order], scores[order], Verified(checked.scores[order], checked.en_map[order])
 
 
+def check_memory(pack: Any, approximate: bool, verify: VerifyConf, memory_mb: float) -> None:
+    """Refuse, naming ``vpr.memory_mb``, a pack whose search would hold more than ``memory_mb``: the index
+    (the exact one's vectors, or the approximate one's serialised codes) and the screen's block cache."""
+    from runtime.errors import ConfigError
+
+    if approximate:
+        index_b = len(pack.blob(INDEX_BLOB))
+    else:
+        n, d = (int(v) for v in pack.array(DESC_ARRAY).shape)
+        index_b = vindex.exact_index_bytes(n, d)
+    need = index_b / 1e6 + (verify.screen_cache_mb if verify.method is not Verification.NONE else 0.0)
+    if need > memory_mb:
+        raise ConfigError(
+            "vpr.memory_mb",
+            f"{pack.path}: the map's search needs about {need:.0f} MB ({index_b / 1e6:.0f} MB of index for "
+            f"{pack.n_tiles} tiles), over the budget of {memory_mb:g} MB",
+            hint="raise vpr.memory_mb if the board has the memory, lower vpr.verify.screen_cache_mb, or rebuild "
+                 "the pack with a compact index (mapbuild build --pca 256 --index auto)",
+        )
+
+
 def check_pack_extractor(pack: Any, identity: dict[str, Any]) -> None:
     """Raise :class:`ExtractorMismatchError` unless ``identity`` matches the extractor of the pack's descriptors."""
     dst = pack.require_stage("describe", hint="run `mapbuild describe PACK`")
@@ -301,6 +326,7 @@ def check_pack_extractor(pack: Any, identity: dict[str, Any]) -> None:
 __all__ = [
     "QueryResult",
     "Retriever",
+    "check_memory",
     "check_pack_extractor",
     "describe",
     "feature_keep_mask",

@@ -17,9 +17,9 @@ the masked normalised cross-correlation ``<f_view, f_map(. + t)> / (|f_view| |f_
 over the translations ``t`` that put the view's nadir point inside the tile's own grid cell (a square of
 one stride around its centre), so a neighbour of the right place cannot borrow the right place's peak.
 
-Two stages use that score. A coarse *screen* (40 px working views) scores every tile of the map with one
-correlation over the whole map's mosaic (or, on a map too large for that, the VLAD top ``coarse_k`` one by
-one) and keeps the best ``top_k``; *verification* at 128 px ranks those by
+Two stages use that score. A coarse *screen* (40 px working views) scores every tile of the map with the
+correlation over the map's mosaic, block by block (:mod:`runtime.vpr.screen`; on a map too large for that,
+the VLAD top ``coarse_k`` one by one) and keeps the best ``top_k``; *verification* at 128 px ranks those by
 ``score + vlad_weight * (vlad - best vlad)``: the correlation decides where it is confident and VLAD breaks
 its near-ties. The screen exists because verification can only promote what reaches it, and the VLAD
 shortlist was the limit. The peak also gives the nadir point's map position
@@ -44,8 +44,9 @@ from numpy.typing import NDArray
 
 from runtime.pack.format import TILE_IMAGES, TILE_THUMBS
 from runtime.vpr.mosaic import Reference, reference_from_tiles
-from runtime.vpr.overview import overview_at, shrunk_tile, stored_overview
+from runtime.vpr.overview import overview_image, shrunk_tile
 from runtime.vpr.prepare import PreparedView
+from runtime.vpr.screen import MapRaster, MapScreen
 
 F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
@@ -68,10 +69,17 @@ class VerifyConf:
 
     method: Verification = Verification.ORIENTATION
     top_k: int = 30  # candidates verified at the full working size
-    # the screen correlates the view with the whole map at once (one mosaic of every tile at the coarse
-    # size, built on the first query, and its spectrum) when that mosaic has at most this many megapixels:
-    # about 1.5 x 1.5 km of 60 m tiles. Larger maps screen the VLAD top ``coarse_k`` one by one
-    whole_map_mpx: float = 1.0
+    # the screen correlates the view with the whole map (in blocks of ``screen_block_px``: runtime.vpr.screen)
+    # when the map at the coarse size has at most this many megapixels, about 144 km^2 of 60 m tiles at 40 px;
+    # larger maps screen the VLAD top ``coarse_k`` one by one. The map's pixels are what a screen costs
+    whole_map_mpx: float = 64.0
+    screen_block_px: int = 1024  # FFT size of a screen block (maps and regions that fit are one block)
+    screen_cache_mb: float = 256.0  # block spectra kept between queries (12.6 MB per 1024 px block)
+    # the heading search correlates the view at every ``heading_search_deg`` step with the whole map: about
+    # 1.3 s of one core per megapixel for 24 headings (bench/scale_vpr.py, NAIP and Autzen at 1 m/px), so on
+    # maps above this many megapixels at the coarse size (about 17 km^2) it would cost over 10 s per keyframe,
+    # and VLAD over ``n_rotations`` headings is used instead
+    heading_search_mpx: float = 8.0
     coarse_k: int = 120  # VLAD candidates screened one by one on larger maps; at most top_k turns the screen off
     coarse_view_px: int = 40  # the screen's working size: 64 px was within noise at twice the cost
     coarse_blur_px: float = 0.7  # Gaussian sigma before the screen's gradients (working pixels)
@@ -140,49 +148,6 @@ class _Work:
         return self.fields[0][1].shape  # type: ignore[return-value]
 
 
-class _MapSpectrum:
-    """The whole map's orientation field (zero-padded by ``pad`` on every side) in the Fourier domain, so that
-    correlating a view over all of it costs a few FFTs of the map's size per heading tried.
-
-    The masked normalised cross-correlation of :func:`cell_correlation`, ``<f, g> / (|f| |g_masked|)``, as
-    two correlations: the field's channels with the view's, and the field's energy with the view's mask.
-    Circular correlation equals the linear one at every placement that keeps the view inside the padded
-    field, which are the only ones read (:meth:`valid_shape`)."""
-
-    def __init__(self, ref: Reference, field: F32, pad: int) -> None:
-        from scipy import fft
-
-        self.ref = ref
-        self.pad = np.array([pad, pad], float)
-        self.field_shape = field.shape[:2]
-        self.shape = (fft.next_fast_len(field.shape[0], real=True), fft.next_fast_len(field.shape[1], real=True))
-        energy = np.asarray(field[..., 0] ** 2 + field[..., 1] ** 2, np.float32)
-        self._spectra = [fft.rfft2(a, s=self.shape) for a in (field[..., 0], field[..., 1], energy)]
-        self._scale = float(np.max(energy)) if energy.size else 0.0
-
-    def valid_shape(self, h: int, w: int) -> tuple[int, int]:
-        return self.field_shape[0] - h + 1, self.field_shape[1] - w + 1
-
-    def ncc(self, view_field: F32, view_mask: Mask) -> F32:
-        """NCC at every placement (top-left corner, padded pixels) of the view; -1 where no map is seen."""
-        from scipy import fft
-
-        h, w = view_mask.shape
-        f0, f1, fe = self._spectra
-        t0, t1, tm = (np.conj(fft.rfft2(a, s=self.shape)) for a in
-                      (view_field[..., 0], view_field[..., 1], view_mask.astype(np.float32)))
-        num = fft.irfft2(f0 * t0 + f1 * t1, s=self.shape)
-        energy = fft.irfft2(fe * tm, s=self.shape)
-        vh, vw = self.valid_shape(h, w)
-        num, energy = num[:vh, :vw], energy[:vh, :vw]
-        norm = float(np.sum(view_field.astype(np.float64) ** 2))
-        # below the FFT's rounding of the largest energy, the map under the view is flat or absent
-        seen = energy > 1e-5 * max(self._scale, 1e-12)
-        out = np.full((vh, vw), -1.0, np.float32)
-        out[seen] = num[seen] / np.sqrt(energy[seen] * norm)
-        return np.clip(out, -1.0, 1.0)
-
-
 def orientation_field(image: U8, valid: Mask, blur_px: float) -> tuple[F32, Mask]:
     """Magnitude-weighted doubled-angle gradient field ``(H, W, 2)`` and the pixels it is defined on
     (valid pixels whose 5x5 neighbourhood is valid: the edge of the data is not an edge of the ground)."""
@@ -235,7 +200,7 @@ def check_conf(conf: VerifyConf, where: str = "verify") -> None:
     from runtime.errors import ConfigError
 
     for name, least in (("top_k", 1), ("coarse_k", 0), ("max_view_px", 8), ("coarse_view_px", 8),
-                        ("cache_references", 0)):
+                        ("cache_references", 0), ("screen_block_px", 64)):
         if getattr(conf, name) < least:
             raise ConfigError(f"{where}.{name}", f"too small: {getattr(conf, name)} (at least {least})")
     if not (math.isfinite(conf.heading_search_deg) and 0 <= conf.heading_search_deg <= 90):
@@ -244,7 +209,8 @@ def check_conf(conf: VerifyConf, where: str = "verify") -> None:
     if not conf.angles_deg or not all(math.isfinite(a) for a in conf.angles_deg):
         raise ConfigError(f"{where}.angles_deg", f"needs at least one finite angle, got {list(conf.angles_deg)}",
                           hint="[0.0] verifies at the given heading only")
-    for name in ("vlad_weight", "coarse_vlad_weight", "blur_px", "coarse_blur_px", "whole_map_mpx"):
+    for name in ("vlad_weight", "coarse_vlad_weight", "blur_px", "coarse_blur_px", "whole_map_mpx",
+                 "heading_search_mpx", "screen_cache_mb"):
         v = getattr(conf, name)
         if not (math.isfinite(v) and v >= 0):
             raise ConfigError(f"{where}.{name}", f"must be a finite number >= 0, got {v}")
@@ -271,9 +237,7 @@ class Verifier:
         self._tiles: OrderedDict[tuple[int, int], U8] = OrderedDict()
         self._fields: OrderedDict[tuple[Any, ...], tuple[Reference, F32]] = OrderedDict()
         self.field_hits = 0  # reference fields found in the cache (:meth:`_reference_field`)
-        self._maps: dict[tuple[int, float, int], _MapSpectrum] = {}
-        self._overview: Reference | None = None  # the pack's stored overview (None: it has none)
-        self._overview_read = False
+        self._maps: dict[tuple[int, float, int], MapScreen] = {}
 
     @property
     def screens_whole_map(self) -> bool:
@@ -329,8 +293,11 @@ class Verifier:
 
     @property
     def searches_heading(self) -> bool:
-        """Whether :meth:`heading_search` can answer (a whole-map screen and a search step)."""
-        return self.screens_whole_map and self.conf.heading_search_deg > 0
+        """Whether :meth:`heading_search` can answer (a whole-map screen within ``heading_search_mpx`` and a
+        search step)."""
+        c = self.conf
+        return (self.screens_whole_map and c.heading_search_deg > 0
+                and self._map_mpx(c.coarse_view_px) <= c.heading_search_mpx)
 
     def heading_search(self, view: PreparedView) -> HeadingFound | None:
         """The heading at which ``view`` (prepared at any heading) best matches anywhere on the map: the
@@ -343,9 +310,7 @@ class Verifier:
         work = self._work(view, coarse=True, angles=angles)
         if work is None:
             return None
-        h, w = work.shape
-        spec = self._map_spectrum(work.tile_px, work.blur_px, max(h, w))
-        peaks = np.array([float(spec.ncc(vf, vm).max()) for vf, vm in work.fields])
+        peaks = self._map_screen(work).peaks(work.fields)
         best = int(np.argmax(peaks))
         apart = np.abs((np.asarray(angles) - angles[best] + 180.0) % 360.0 - 180.0) > 1.5 * step
         return HeadingFound(angles[best], float(peaks[best]), float(peaks[apart].max()) if apart.any() else -1.0)
@@ -382,40 +347,33 @@ class Verifier:
         return (e1 - e0) * (n1 - n0) / mpp**2 / 1e6
 
     def _whole_map_scores(self, work: _Work, tile_ids: NDArray[np.int64]) -> F64 | None:
-        """Coarse scores of ``tile_ids`` from one correlation of the view over the whole map (each tile's
-        best placement with the nadir point in its cell, as :func:`cell_correlation`); None when the map's
-        mosaic at this working size exceeds ``whole_map_mpx``."""
+        """Coarse scores of ``tile_ids`` from the correlation of the view over the map (each tile's best
+        placement with the nadir point in its cell, as :func:`cell_correlation`), computed only over the blocks
+        the tiles' cells meet (:class:`runtime.vpr.screen.MapScreen`); None when the map's mosaic at this
+        working size exceeds ``whole_map_mpx``."""
         if self._map_mpx(work.tile_px) > self.conf.whole_map_mpx:
             return None
-        h, w = work.shape
-        spec = self._map_spectrum(work.tile_px, work.blur_px, max(h, w))
-        res = np.full(spec.valid_shape(h, w), -1.0, np.float32)
-        for vf, vm in work.fields:
-            np.maximum(res, spec.ncc(vf, vm), out=res)
+        screen = self._map_screen(work)
         t = self.pack.tiles
         ids = np.asarray(tile_ids, np.int64)
-        cells = spec.ref.en_to_px(np.c_[t.easting[ids], t.northing[ids]]) + spec.pad  # padded pixels
+        cells = screen.raster.en_to_px(np.c_[t.easting[ids], t.northing[ids]]) + screen.pad  # padded pixels
         lo, hi = cell_placements(cells, work.nadir, work.half_px)
-        out = np.full(len(ids), -1.0)
-        for i in range(len(ids)):
-            cell = res[lo[i, 1]: hi[i, 1] + 1, lo[i, 0]: hi[i, 0] + 1]
-            if cell.size:
-                out[i] = float(cell.max())
-        return out
+        return screen.cell_scores(work.fields, lo, hi)
 
-    def _map_spectrum(self, tile_px: int, blur_px: float, pad: int) -> _MapSpectrum:
-        """The whole map at ``tile_px`` per tile footprint (the pack's stored overview, downsampled:
-        :mod:`runtime.vpr.overview`), its orientation field padded by ``pad`` and that field's spectra, built
-        once per working size (one or two per flight: altitudes change slowly)."""
-        key = (tile_px, blur_px, pad)
+    def _map_screen(self, work: _Work) -> MapScreen:
+        """The map at ``work``'s tile size (read from the pack's stored overview: :mod:`runtime.vpr.overview`)
+        for views up to ``work``'s size (padded in steps of 8 px, so a flight needs one or two), made on first
+        use and kept for the next queries (altitudes change slowly)."""
+        h, w = work.shape
+        key = (work.tile_px, work.blur_px, 8 * math.ceil(max(h, w) / 8))
         if key not in self._maps:
-            if not self._overview_read:
-                self._overview, self._overview_read = stored_overview(self.pack), True
-            ref = overview_at(self.pack, float(self.pack.grid.footprint_m) / tile_px, self._overview)
-            field = _padded(orientation_field(ref.image, ref.valid, blur_px)[0], pad, pad)
+            footprint = float(self.pack.grid.footprint_m)
+            raster = MapRaster(overview_image(self.pack, footprint / work.tile_px), footprint / work.tile_px)
             while len(self._maps) >= 2:
                 self._maps.pop(next(iter(self._maps)))
-            self._maps[key] = _MapSpectrum(ref, field, pad)
+            c = self.conf
+            self._maps[key] = MapScreen(raster, work.blur_px, key[2], orientation_field, c.screen_block_px,
+                                        c.screen_cache_mb)
         return self._maps[key]
 
     def _near(self, tile_id: int, half_m: float) -> list[int]:
