@@ -222,6 +222,7 @@ def measure(pack: Path, views: list[Any], mode: str, prior_sigma_m: float = 0.0,
     and ``unknown`` headings; with ``prior_sigma_m`` the region search the runtime runs after a fix
     (:class:`runtime.vpr.large.RegionSearch`, a prior that far off the truth) and the verification."""
     from runtime.features.tuning import tune_process
+    from runtime.timing import StageClock
     from runtime.vpr.large import RegionSearch
     from runtime.vpr.retrieval import Retriever
 
@@ -240,9 +241,9 @@ def measure(pack: Path, views: list[Any], mode: str, prior_sigma_m: float = 0.0,
             prior = (np.array([q.e, q.n]) + rng.normal(0, prior_sigma_m, 2), prior_sigma_m**2 * np.eye(2))
             found = region.search(desc, r.shortlist(5, True), prior)
             regional += found.regional
-            t0 = time.perf_counter()
-            ids = r.verified(view, found.ids, found.scores.astype(float), 5)[0]
-            screen.append(1e3 * (time.perf_counter() - t0))
+            clock = StageClock()
+            ids = r.verified(view, found.ids, found.scores.astype(float), 5, clock)[0]
+            screen.append(1e3 * clock.stages.get("screen", (0.0, 0.0))[1])
             t = r.pack.tiles
             en = np.c_[t.easting[ids], t.northing[ids]]
         else:
@@ -292,7 +293,8 @@ def pct(v: list[float], q: float) -> float:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--areas", default="1,10,25", help="map areas, km^2 (comma-separated)")
+    ap.add_argument("--areas", default=None, help="map areas, km^2 (comma-separated; default 1,10,25)")
+    ap.add_argument("--quick", action="store_true", help="1 and 10 km^2, 20 views, known heading only")
     ap.add_argument("--work", type=Path, default=REPO / "build" / "scale-vpr")
     ap.add_argument("--workers", type=int, default=1, help="mapbuild build --workers")
     ap.add_argument("--maps-only", action="store_true", help="make and build the maps, measure nothing")
@@ -304,7 +306,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--modes", default="known,unknown,prior10,prior30",
                     help="known / unknown heading; priorS: after a fix, a prior S m off (the region search)")
     args = ap.parse_args(argv)
-    areas = sorted(float(a) for a in args.areas.split(","))
+    if args.quick:
+        args.areas = args.areas or "1,10"
+        args.queries, args.modes = min(args.queries, 20), "known"
+    areas = sorted(float(a) for a in (args.areas or "1,10,25").split(","))
+    print("Chosen on and measured on real imagery only: NAIP 2014 (the map) and 2012 (the views) at 1 m/px, with "
+          "NAIP years and Autzen as distractors; defaults checked here: verify.heading_search_mpx, "
+          "verify.whole_map_mpx, vpr.memory_mb.\n", flush=True)
     largest = max(layout_slots(100.0), layout_slots(max(areas)))
     for a in areas:
         tif = make_map(args.work, a, largest)
@@ -312,15 +320,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{a:g} km^2: {tif.name} -> {pack.name} ({secs:.0f} s)", flush=True)
     if args.maps_only:
         return 0
-    modes = args.modes.split(",")
+    modes = [m for m in args.modes.split(",") if m]
     region_conf = None
     if args.region_min_tiles is not None:
         from runtime.vpr.large import RegionConf
 
         region_conf = RegionConf(min_pack_tiles=args.region_min_tiles)
-    print("\n| map | tiles | pack | mode | R@1 | R@5 | VLAD R@30 | CPU ms/query p50 / p90 | screen ms p50 "
-          "| screen s/km² | from region |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    if modes:
+        print("\n| map | tiles | pack | mode | R@1 | R@5 | VLAD R@30 | CPU ms/query p50 / p90 | screen ms p50 "
+              "| screen s/km² | from region |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|")
     views = None
     for a in areas:
         pack = args.work / "packs" / f"scale_{layout_slots(a)}x{layout_slots(a)}.fpack"

@@ -29,7 +29,7 @@ import numpy as np
 from mapbuild.errors import OutputError
 from runtime import __version__
 from runtime.config import to_dict
-from runtime.errors import PackIncompleteError
+from runtime.errors import PackIncompleteError, PackIntegrityError
 from runtime.pack import format as fmt
 from runtime.pack import hashing
 from runtime.pack.reader import load_tile_table, read_manifest, table_hash
@@ -37,6 +37,9 @@ from runtime.pack.reader import load_tile_table, read_manifest, table_hash
 #: Scratch folder inside a pack (or its partial build) for distributed stages' staging arrays and per-block
 #: markers (:mod:`mapbuild.distributed`); removed when the stage commits.
 STAGING_DIR = ".staging"
+# arrays larger than this also record a hash per block of rows (a 100 km^2 map's tile images are ~12 GB of
+# values: a runtime that reads a few tiles checks those blocks, not the whole array first)
+BLOCK_HASH_BYTES = 64 << 20
 _NAME_RE = re.compile(r"^[A-Za-z0-9_.-]+(/[A-Za-z0-9_.-]+)*$")
 
 
@@ -217,16 +220,21 @@ class _ArrayStore:
             raise ValueError(f"array {name!r} was never written")
         arr = root[name]
         pend = self._pending.get(name) or self.manifest["arrays"].get(name) or {}
-        return {
+        big = int(np.prod(arr.shape, dtype=np.int64)) * np.dtype(arr.dtype).itemsize > BLOCK_HASH_BYTES
+        whole, step, blocks = hashing.array_hashes(arr, blocks=big)
+        entry = {
             "shape": [int(s) for s in arr.shape],
             "dtype": str(np.dtype(arr.dtype)),
             "chunks": [int(c) for c in arr.chunks],
-            "sha256": hashing.array_hash(arr),
+            "sha256": whole,
             "stage": stage,
             "per_tile": bool(pend.get("per_tile", False)),
             "attrs": dict(pend.get("attrs") or {}),
             "onboard": bool(pend.get("onboard", True)),
         }
+        if big:  # a reader checks the blocks it reads instead of hashing gigabytes first
+            entry.update(block_rows=step, block_sha256=blocks)
+        return entry
 
     def _blob_entry(self, name: str, stage: str) -> dict[str, Any]:
         f = self.path / fmt.BLOBS_DIR / name
@@ -334,6 +342,27 @@ class PackWriter(_ArrayStore):
             self.save_manifest()
         except OSError as exc:
             raise output_error_from_oserror(self.path, exc) from None
+
+    def add_block_hashes(self) -> list[str]:
+        """Record per-block hashes for the large arrays of a pack made before they existed, checking each
+        array's whole hash on the way (one read of it); the names of the arrays updated. The pack id does not
+        change: it covers the whole-array hashes."""
+        done = []
+        root = self._root()
+        for name, entry in sorted(self.manifest["arrays"].items()):
+            nbytes = int(np.prod(entry["shape"], dtype=np.int64)) * np.dtype(entry["dtype"]).itemsize
+            if entry.get("block_sha256") or nbytes <= BLOCK_HASH_BYTES or name not in root:
+                continue
+            whole, step, blocks = hashing.array_hashes(root[name])
+            if whole != entry["sha256"]:
+                raise PackIntegrityError(f"{self.path}: array {name} does not match its content hash",
+                                         hint="reinstall or rebuild the pack")
+            entry.update(block_rows=step, block_sha256=blocks)
+            done.append(name)
+        if done:
+            self.manifest["updated"] = now_iso()
+            self.save_manifest()
+        return done
 
     def drop_stage(self, name: str) -> None:
         """Forget stage ``name`` and delete its arrays and blobs (before rerunning it with --overwrite)."""

@@ -166,3 +166,66 @@ def test_tampering_is_detected(pack_path: Path) -> None:
     (pack_path / fmt.MANIFEST_NAME).write_text(json.dumps(m2))
     with pytest.raises(PackIncompleteError, match="resume"):
         MapPack.open(pack_path)
+
+
+def _with_block_hashes(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Path:
+    """A real pack whose tile images record per-block hashes of 2 tiles each (thresholds lowered so that a
+    small pack has several blocks)."""
+    from mapbuild import pack_writer
+    from runtime.pack import hashing
+
+    monkeypatch.setattr(pack_writer, "BLOCK_HASH_BYTES", 1024)
+    monkeypatch.setattr(hashing, "_BLOCK_BYTES", 2 * 32 * 32 * 3)
+    tif = write_geotiff(tmp_path / "o.tif", crs="EPSG:32615", transform=(0.5, 0, 560000.0, 0, -0.5, 5190000.0),
+                        width=200, height=200, fill=texture_fill(seed=2))
+    return tiling.run(CONF, [tif], tmp_path / "blocks.fpack").path
+
+
+def test_a_large_array_is_checked_block_by_block_as_it_is_read(monkeypatch: pytest.MonkeyPatch,
+                                                               tmp_path: Path) -> None:
+    import zarr
+
+    path = _with_block_hashes(monkeypatch, tmp_path)
+    entry = json.loads((path / fmt.MANIFEST_NAME).read_text())["arrays"][fmt.TILE_IMAGES]
+    n = entry["shape"][0]
+    assert entry["block_rows"] == 2 and len(entry["block_sha256"]) == (n + 1) // 2
+    p = MapPack.open(path)
+    p.tile_images([0])
+    assert p._blocks_verified[fmt.TILE_IMAGES] == {0} and fmt.TILE_IMAGES not in p._verified
+    # a changed tile in another block: the first block still reads, the changed one is refused
+    arr = zarr.open_array(str(path / fmt.ARRAYS_NAME / fmt.TILE_IMAGES), mode="r+")
+    arr[n - 1] = np.asarray(arr[n - 1]) ^ 1
+    p = MapPack.open(path)
+    assert p.tile_images([1]).shape[0] == 1
+    with pytest.raises(PackIntegrityError, match=f"{fmt.TILE_IMAGES} rows"):
+        p.tile_images([n - 1])
+    with pytest.raises(PackIntegrityError, match="rows"):
+        p.checked(fmt.TILE_IMAGES)[n - 1:]
+    assert p.checked(fmt.TILE_IMAGES)[0].shape == tuple(entry["shape"][1:])
+    with pytest.raises(PackIntegrityError):
+        validate_pack(path)  # the whole-array hash still covers everything
+
+
+def test_upgrade_adds_block_hashes_to_an_older_pack_without_changing_its_id(monkeypatch: pytest.MonkeyPatch,
+                                                                         tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from mapbuild.cli import app
+
+    path = _with_block_hashes(monkeypatch, tmp_path)
+    assert CliRunner().invoke(app, ["upgrade", str(path)]).exit_code == 0  # the overview stage
+    m = json.loads((path / fmt.MANIFEST_NAME).read_text())
+    want = m["arrays"][fmt.TILE_IMAGES]["block_sha256"]
+    for entry in m["arrays"].values():
+        entry.pop("block_rows", None)
+        entry.pop("block_sha256", None)
+    (path / fmt.MANIFEST_NAME).write_text(json.dumps(m))
+    old = MapPack.open(path)
+    old.tile_images([0])
+    assert fmt.TILE_IMAGES in old._verified  # no blocks: the whole array is checked first
+    res = CliRunner().invoke(app, ["upgrade", str(path)])
+    assert res.exit_code == 0, res.output
+    assert "block hashes" in res.output and fmt.TILE_IMAGES in res.output
+    m2 = json.loads((path / fmt.MANIFEST_NAME).read_text())
+    assert m2["arrays"][fmt.TILE_IMAGES]["block_sha256"] == want and m2["pack_id"] == m["pack_id"]
+    assert "already current" in CliRunner().invoke(app, ["upgrade", str(path)]).output

@@ -44,21 +44,53 @@ def json_hash(obj: Any) -> str:
 
 def array_hash(arr: ArrayLikeChunked | np.ndarray) -> str:
     """sha256 of dtype, shape and C-order little-endian values; reads ``arr`` in blocks along axis 0."""
-    dtype = np.dtype(arr.dtype).newbyteorder("<") if np.dtype(arr.dtype).byteorder == ">" else np.dtype(arr.dtype)
-    shape = tuple(int(s) for s in arr.shape)
+    return array_hashes(arr, blocks=False)[0]
+
+
+def array_hashes(arr: ArrayLikeChunked | np.ndarray, *, blocks: bool = True) -> tuple[str, int, list[str]]:
+    """:func:`array_hash`, the rows per block it reads (:func:`block_rows`) and, with ``blocks``, each
+    block's :func:`block_hash`: one pass over the values."""
+    dtype, shape = _canonical(arr)
     h = hashlib.sha256(f"{dtype.str}|{shape}".encode())
     if not shape:
         h.update(np.asarray(arr[()], dtype=dtype).tobytes())
-        return h.hexdigest()
+        return h.hexdigest(), 0, []
+    step = block_rows(arr)
+    out = []
+    for start in range(0, shape[0], step):
+        data = np.ascontiguousarray(np.asarray(arr[start : start + step]), dtype=dtype).tobytes()
+        h.update(data)
+        if blocks:
+            out.append(_block_digest(dtype, shape, start, data))
+    return h.hexdigest(), step, out
+
+
+def block_rows(arr: ArrayLikeChunked | np.ndarray) -> int:
+    """Rows per block: about 16 MB, a whole number of chunks along axis 0."""
+    dtype, shape = _canonical(arr)
     row_bytes = max(1, int(np.prod(shape[1:], dtype=np.int64)) * dtype.itemsize)
     chunks = getattr(arr, "chunks", None)
     step = max(1, _BLOCK_BYTES // row_bytes)
     if chunks:
         step = max(int(chunks[0]), (step // int(chunks[0])) * int(chunks[0]))
-    for start in range(0, shape[0], step):
-        block = np.ascontiguousarray(np.asarray(arr[start : start + step]), dtype=dtype)
-        h.update(block.tobytes())
-    return h.hexdigest()
+    return step
+
+
+def block_hash(arr: ArrayLikeChunked | np.ndarray, start: int, step: int) -> str:
+    """sha256 of rows ``start .. start + step`` of ``arr`` with its dtype, shape and the block's start: what a
+    reader checks before it uses part of a large array (a block moved elsewhere in the array does not pass)."""
+    dtype, shape = _canonical(arr)
+    data = np.ascontiguousarray(np.asarray(arr[start : start + step]), dtype=dtype).tobytes()
+    return _block_digest(dtype, shape, start, data)
+
+
+def _block_digest(dtype: np.dtype[Any], shape: tuple[int, ...], start: int, data: bytes) -> str:
+    return hashlib.sha256(f"{dtype.str}|{shape}|{start}|".encode() + data).hexdigest()
+
+
+def _canonical(arr: ArrayLikeChunked | np.ndarray) -> tuple[np.dtype[Any], tuple[int, ...]]:
+    dt = np.dtype(arr.dtype)
+    return (dt.newbyteorder("<") if dt.byteorder == ">" else dt), tuple(int(s) for s in arr.shape)
 
 
 def columns_hash(columns: Mapping[str, np.ndarray], order: Iterable[str]) -> str:

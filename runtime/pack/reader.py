@@ -267,6 +267,28 @@ def validate_manifest(manifest: dict[str, Any], *, where: object) -> None:
         raise PackIntegrityError(f"{where}: manifest field {loc}: {err.message}", hint="reinstall or rebuild the pack")
 
 
+class CheckedArray:
+    """A pack array whose slices are checked against the pack's hashes before they are returned
+    (:meth:`MapPack.verify_rows`); sliceable like the zarr array, along axis 0 by a slice or an index."""
+
+    def __init__(self, pack: MapPack, name: str) -> None:
+        self.pack, self.name = pack, name
+        arr = pack.array(name)
+        self.shape, self.dtype = tuple(int(v) for v in arr.shape), arr.dtype
+
+    def __getitem__(self, key: Any) -> np.ndarray:
+        first = key[0] if isinstance(key, tuple) else key
+        if isinstance(first, slice):
+            lo, hi, _ = first.indices(self.shape[0])
+        elif isinstance(first, (int, np.integer)):
+            lo = int(first) % self.shape[0]
+            hi = lo + 1
+        else:
+            lo, hi = 0, self.shape[0]
+        self.pack.verify_rows(self.name, lo, hi)
+        return np.asarray(self.pack.array(self.name)[key])
+
+
 class MapPack:
     """A map pack opened for reading. See :mod:`runtime.pack` for the layout and API."""
 
@@ -277,6 +299,7 @@ class MapPack:
         self._group: Any = None
         self._arrays: dict[str, Any] = {}
         self._verified: set[str] = set()  # arrays whose content hash was checked (once per open)
+        self._blocks_verified: dict[str, set[int]] = {}  # blocks of large arrays checked (verify_rows)
 
     # --- opening and checking ----------------------------------------------------------------------
     @classmethod
@@ -373,6 +396,38 @@ class MapPack:
         if name in self._verified:
             return
         self._check_hash(name, self.array(name))
+
+    def verify_rows(self, name: str, lo: int, hi: int) -> None:
+        """Check rows ``lo .. hi`` of array ``name`` before they are used: the blocks they fall in, against the
+        per-block hashes a large array records (each block once per open), else the whole array once."""
+        entry = self.manifest["arrays"][name]
+        blocks, step = entry.get("block_sha256"), int(entry.get("block_rows") or 0)
+        if not blocks or step <= 0 or name in self._verified:
+            self.verify_array(name)
+            return
+        arr = self.array(name)
+        done = self._blocks_verified.setdefault(name, set())
+        for b in range(max(0, lo) // step, (max(lo + 1, hi) - 1) // step + 1):
+            if b in done or b >= len(blocks):
+                continue
+            try:
+                digest = hashing.block_hash(arr, b * step, step)
+            except Exception as exc:  # a damaged chunk fails inside the codec with library-specific errors
+                raise PackIntegrityError(
+                    f"{self.path}: array {name} cannot be decoded ({type(exc).__name__}: {exc})",
+                    hint="reinstall or rebuild the pack",
+                ) from None
+            if digest != blocks[b]:
+                raise PackIntegrityError(
+                    f"{self.path}: array {name} rows {b * step}..{(b + 1) * step - 1} do not match their hash",
+                    hint="reinstall or rebuild the pack",
+                )
+            done.add(b)
+
+    def checked(self, name: str) -> CheckedArray:
+        """Array ``name`` read by slices, each slice's rows checked first (:meth:`verify_rows`): for large
+        arrays read in parts (the overview of a large map)."""
+        return CheckedArray(self, name)
 
     def _check_hash(self, name: str, values: Any) -> None:
         try:
@@ -600,7 +655,6 @@ class MapPack:
         as one slice (zarr decodes a slice's chunks concurrently; one row at a time would decode a chunk of
         many thumbnails once per row)."""
         ids = np.asarray(rows, dtype=np.int64).reshape(-1)
-        self.verify_array(name)
         arr = self.array(name)
         out = np.zeros((len(ids), *arr.shape[1:]), np.dtype(arr.dtype))
         if not len(ids):
@@ -610,6 +664,7 @@ class MapPack:
         for run in np.split(ks, np.flatnonzero(np.diff(ks) > 1) + 1):
             lo, hi = int(run[0]) * c, min((int(run[-1]) + 1) * c, int(arr.shape[0]))
             inside = (ids >= lo) & (ids < hi)
+            self.verify_rows(name, lo, hi)
             out[inside] = np.asarray(arr[lo:hi])[ids[inside] - lo]
         return out
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import faiss
 import numpy as np
@@ -86,8 +87,9 @@ EXACT_F32_BYTES = 512 << 20
 _ADD_ROWS = 8192  # rows converted and added at a time: bounded peak memory beside the stored array
 
 
-def exact_index(x: NDArray[np.floating]) -> faiss.Index:
-    """Exact inner-product search over the rows of ``x``: ``IndexFlatIP`` (float32, BLAS), or over
+def exact_index(x: Any) -> faiss.Index:
+    """Exact inner-product search over the rows of ``x`` (an array, or anything sliceable along its rows with a
+    ``shape``): ``IndexFlatIP`` (float32, BLAS), or over
     :data:`EXACT_F32_BYTES` a float16 ``IndexScalarQuantizer`` (the same scores on float16 descriptors)."""
     n, d = x.shape
     index: faiss.Index

@@ -73,7 +73,8 @@ def stored_overview(pack: Any) -> Reference | None:
 
 
 # stored overviews up to this size are read whole and checked against their hash; larger ones (maps of tens
-# of km^2) are read by window as the screen needs them (``mapbuild validate`` checks every chunk)
+# of km^2) are read by window as the screen needs them, each window's rows checked against the block hashes
+# the pack records for large arrays (MapPack.checked)
 WHOLE_READ_BYTES = 64 << 20
 
 
@@ -85,7 +86,7 @@ def overview_image(pack: Any, m_per_px: float) -> MapImage:
     if st is not None and pack.has_array(OVERVIEW_ARRAY) and float(st["summary"]["m_per_px"]) <= m_per_px * 1.001:
         arr = pack.array(OVERVIEW_ARRAY)
         nbytes = int(np.prod(arr.shape))
-        data = pack.load(OVERVIEW_ARRAY) if nbytes <= WHOLE_READ_BYTES else arr
+        data = pack.load(OVERVIEW_ARRAY) if nbytes <= WHOLE_READ_BYTES else pack.checked(OVERVIEW_ARRAY)
         return MapImage(data, np.asarray(st["summary"]["nw_en"], float), float(st["summary"]["m_per_px"]))
     ref = overview_at(pack, m_per_px)
     return MapImage(ref.image, ref.nw_en, ref.m_per_px)

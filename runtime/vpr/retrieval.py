@@ -186,7 +186,8 @@ class Retriever:
             index = vindex.deserialize(pack.blob(INDEX_BLOB), conf_from_dict(vindex.IndexConf, ist["index"]))
         else:
             # Only the exact index needs the descriptors in RAM (an approximate one holds its own codes).
-            index = vindex.exact_index(pack.load(DESC_ARRAY))
+            # read in slices, each checked against the pack's hashes: the float16 array is not held beside the index
+            index = vindex.exact_index(pack.checked(DESC_ARRAY))
         return cls(pack, conf, extractor, centres, pca, index, vc)
 
     # --- per query -----------------------------------------------------------------------------------
