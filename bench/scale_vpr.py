@@ -9,19 +9,25 @@ from real imagery with look-alike distractors: the NAIP farmland scene (``../sha
 at 1 m/px (its geotransform scaled 5 m -> 1 m about the upper-left corner, as the independent NAIP flight was
 rendered) in the map year (2014) at its own place, surrounded by 512 m squares of every other year and of
 the Autzen town orthophoto (``../shared/data/autzen``, resampled to 1 m/px), each turned by a multiple of
-15 degrees, mirrored or not and scaled by 1-2.4: a transform is used once per scene, so no two squares show
-the same place and only the centre holds the truth. Maps of several sizes are nested square crops of one
-layout around the true place, so a larger map only adds distractors. Each map is built with the product's
-own ``mapbuild build`` (default preset) and read with the runtime's own ``Retriever.query``.
+15 degrees, mirrored or not and scaled by 1-2.4 (a transform used once per scene). Only the centre holds the
+truth: a NAIP square is mirrored or scaled by at least 1.2, since a copy merely turned would be the true
+place to any search over the heading (the heading search, the strip matcher's yaw search). Maps of several
+sizes are nested square crops of one layout around the true place, so a larger map only adds distractors.
+Each map is built with the product's own ``mapbuild build`` (default preset) and read with the runtime's own
+``Retriever.query``. At 1 m/px a 60 m view holds 12 x 12 of NAIP's 5 m pixels: single views are hard here
+whatever the map size; what the table shows is how the search holds up as the map grows.
 
-The queries: views of another year (2012: real change of crops, water, sensor and sun) cut at random positions
-and headings inside the true place, 60 m squares like a tile footprint. A query is right when the returned
-tile centre is within half a stride (20 m, the paper's 30 m at a 60 m footprint would count neighbours) of
-the truth... see ``RADIUS_M``. Modes: ``known`` heading (the runtime's normal case after the VIO/compass) and
-``unknown`` (the runtime's heading search).
+The queries: views of another year (2012: real change of crops, water, sensor and sun) cut at random
+positions and headings inside the true place, 60 m squares like a tile footprint. A query is right when the
+returned tile centre is within ``RADIUS_M`` (30 m, the paper's radius) of the truth. Modes: ``known``
+heading (the runtime's normal case after the VIO or a compass), ``unknown`` (the runtime's heading search, or
+VLAD over 4 headings on maps over ``verify.heading_search_mpx``), ``priorS`` (after a fix: the region search
+the runtime runs with a prior S m off the truth, falling back to the whole map when the regional best is weak).
 
-Reported per map area: tiles, pack size, R@1 / R@5, median and p90 search time per query (the whole query:
-prepare, describe, VLAD search, screen, verification) on one core, and the CPU seconds per km^2 of the screen.
+Reported per map area: tiles, pack size, R@1 / R@5, VLAD R@30 alone, CPU time per query (the whole query:
+prepare, describe, VLAD search, screen, verification; one core), the screen's wall time and its seconds per
+km^2, and the share of prior queries answered from the region. ``--flights ind-naip,...`` also runs
+``bench/integrity.py``'s independent NAIP flight rows on each map with ``foundloc run``.
 """
 
 from __future__ import annotations
@@ -51,6 +57,7 @@ SLOT_M = 512  # distractor squares (m, = px at 1 m/px)
 NAIP_SCALES = (1.0, 1.2, 1.4, 1.7, 2.0, 2.4)
 AUTZEN_SCALES = (1.0, 1.3, 1.6)
 ANGLES = tuple(range(0, 360, 15))
+LAYOUT = "scale2"  # map file names: a new name when the layout changes, so cached packs are not reused
 RADIUS_M = 30.0  # right: the returned tile's centre within this of the truth (the paper's recall radius)
 VIEW_M, VIEW_PX = 60.0, 240
 
@@ -70,12 +77,16 @@ class Piece:
     scale: float
 
 
-def pieces(n: int, seed: int = 0) -> list[Piece]:
-    """``n`` distractor squares, no transform used twice per place (every NAIP year shows the same place, so
-    the NAIP transforms are all distinct; the identity of the true place is never one of them)."""
+def pieces(n: int, seed: int = 0, true_scene: str = "naip") -> list[Piece]:
+    """``n`` distractor squares, no transform used twice per scene. None shows the true place as a search over
+    the heading (the runtime's heading search, the strip matcher's yaw search) or a scale check of a few
+    percent could find it: NAIP squares are mirrored or scaled by at least 1.2 (a turned copy at scale 1 would
+    be the true place at another heading). Squares may look like turned copies of one another: look-alikes."""
     years = [str(y) for y in naip_years() if y != QUERY_YEAR]
-    naip = [(a, m, s) for s in NAIP_SCALES for m in (False, True) for a in ANGLES if (a, m, s) != (0, False, 1.0)]
-    autzen = [(a, m, s) for s in AUTZEN_SCALES for m in (False, True) for a in ANGLES]
+    naip = [(a, m, s) for s in NAIP_SCALES for m in (False, True) for a in ANGLES
+            if m or s != 1.0 or true_scene != "naip"]
+    autzen = [(a, m, s) for s in AUTZEN_SCALES + ((1.2,) if true_scene == "autzen" else ())
+              for m in (False, True) for a in ANGLES if m or s != 1.0 or true_scene != "autzen"]
     rng = np.random.default_rng(seed)
     out = [Piece(years[i % len(years)], float(a), m, s) for i, (a, m, s) in enumerate(naip)]
     out += [Piece("autzen", float(a), m, s) for a, m, s in autzen]
@@ -99,22 +110,22 @@ def _rgb(path: Path, m_per_px: float | None = None) -> tuple[np.ndarray, Any, An
     return img, tf, crs
 
 
-def render_piece(src: np.ndarray, p: Piece, rng: np.random.Generator) -> np.ndarray:
-    """A ``SLOT_M`` square of ``src`` (1 m/px) seen turned by ``p.angle_deg``, mirrored, scaled by ``p.scale``
-    about a random point that keeps the square inside the source where it can."""
+def render_piece(src: np.ndarray, p: Piece, rng: np.random.Generator, slot_px: int = SLOT_M) -> np.ndarray:
+    """A ``slot_px`` square of ``src`` (at the canvas resolution) seen turned by ``p.angle_deg``, mirrored,
+    scaled by ``p.scale`` about a random point that keeps the square inside the source where it can."""
     import cv2
 
     h, w = src.shape[:2]
     th = math.radians(p.angle_deg)
-    reach = SLOT_M / 2 * (abs(math.cos(th)) + abs(math.sin(th))) / p.scale  # the square's half-extent in src
+    reach = slot_px / 2 * (abs(math.cos(th)) + abs(math.sin(th))) / p.scale  # the square's half-extent in src
     cx = rng.uniform(min(reach, w / 2), max(w - reach, w / 2))
     cy = rng.uniform(min(reach, h / 2), max(h - reach, h / 2))
     # output pixel u -> src: centre + R(th) diag(mirror) (u - c_out) / scale
     c, s = math.cos(th) / p.scale, math.sin(th) / p.scale
     A = np.array([[c, -s], [s, c]]) @ np.diag([-1.0 if p.mirror else 1.0, 1.0])
-    o = np.array([cx, cy]) - A @ np.array([(SLOT_M - 1) / 2, (SLOT_M - 1) / 2])
+    o = np.array([cx, cy]) - A @ np.array([(slot_px - 1) / 2, (slot_px - 1) / 2])
     M = np.c_[A, o]
-    return np.asarray(cv2.warpAffine(src, M, (SLOT_M, SLOT_M), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+    return np.asarray(cv2.warpAffine(src, M, (slot_px, slot_px), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                      borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0)), np.uint8)
 
 
@@ -123,50 +134,93 @@ def layout_slots(area_km2: float) -> int:
     return max(2, round(math.sqrt(area_km2 * 1e6) / SLOT_M))
 
 
-def make_map(work: Path, area_km2: float, largest_slots: int, seed: int = 0) -> Path:
-    """The map GeoTIFF of ``area_km2`` (a central crop of the ``largest_slots`` layout), cached in ``work``."""
+@dataclass(frozen=True)
+class Site:
+    """The true place a layout is built around: its scene name (the distractors of that scene are mirrored or
+    scaled), image, georeference and the canvas resolution (CRS units and metres per pixel)."""
+
+    scene: str
+    image: np.ndarray
+    ul: tuple[float, float]
+    crs: Any
+    units_per_px: float
+    m_per_px: float
+
+    @property
+    def slot_px(self) -> int:
+        return round(SLOT_M / self.m_per_px)
+
+    @property
+    def true_slots(self) -> tuple[int, int]:
+        """Slots (rows, cols) the true place covers."""
+        h, w = self.image.shape[:2]
+        return math.ceil(h / self.slot_px), math.ceil(w / self.slot_px)
+
+
+def site(name: str) -> Site:
+    """``naip``: NAIP 2014 with its 5 m pixels used at 1 m/px about the upper-left corner (as the independent
+    NAIP flight was rendered); ``autzen``: the Autzen orthophoto at its own 1 ft pixels."""
+    if name == "naip":
+        img, tf, crs = _rgb(naip_years()[MAP_YEAR])
+        return Site("naip", img, (tf.c, tf.f), crs, 1.0, 1.0)
+    img, tf, crs = _rgb(DATA / AUTZEN)
+    return Site("autzen", img, (tf.c, tf.f), crs, abs(tf.a), abs(tf.a) * 0.3048)
+
+
+def scene_image(scene: str, m_per_px: float) -> np.ndarray:
+    """A distractor scene at ``m_per_px`` (NAIP years at their 1 m/px use, Autzen at its ground resolution)."""
+    import cv2
+
+    if scene == "autzen":
+        return _rgb(DATA / AUTZEN, m_per_px)[0]
+    img = _rgb(naip_years()[int(scene)])[0]
+    return img if m_per_px == 1.0 else np.asarray(cv2.resize(img, None, fx=1.0 / m_per_px, fy=1.0 / m_per_px,
+                                                             interpolation=cv2.INTER_LINEAR), np.uint8)
+
+
+def make_map(work: Path, area_km2: float, largest_slots: int, seed: int = 0, where: str = "naip") -> Path:
+    """The map GeoTIFF of ``area_km2`` around site ``where`` (a central crop of the ``largest_slots`` layout),
+    cached in ``work``."""
     import rasterio
     from affine import Affine
 
     n = layout_slots(area_km2)
-    out = work / "maps" / f"scale_{n}x{n}.tif"
+    out = work / "maps" / f"{LAYOUT}{'' if where == 'naip' else '-' + where}_{n}x{n}.tif"
     if out.exists():
         return out
     out.parent.mkdir(parents=True, exist_ok=True)
-    years = naip_years()
-    true_img, tf, crs = _rgb(years[MAP_YEAR])  # 5 m/px pixels, used at 1 m/px about the upper-left corner
-    big = largest_slots
-    c0 = (big - 2) // 2  # the true place's slot (row = col) in the largest layout
-    plan = pieces(big * big - 4, seed)
-    rng = np.random.default_rng(seed + 1)
+    st = site(where)
+    tr, tc = st.true_slots
+    big, slot = largest_slots, st.slot_px
+    r0, c0 = (big - tr) // 2, (big - tc) // 2  # the true place's first slot in the largest layout
+    plan = pieces(big * big - tr * tc, seed, where)
     scenes: dict[str, np.ndarray] = {}
     lo = (big - n) // 2
-    canvas = np.zeros((n * SLOT_M, n * SLOT_M, 3), np.uint8)
+    canvas = np.zeros((n * slot, n * slot, 3), np.uint8)
     k = 0
     for r in range(big):
         for c in range(big):
-            if c0 <= r < c0 + 2 and c0 <= c < c0 + 2:
+            if r0 <= r < r0 + tr and c0 <= c < c0 + tc:
                 continue
             p = plan[k]
             k += 1
-            piece_rng = np.random.default_rng([seed, r, c])
             if not (lo <= r < lo + n and lo <= c < lo + n):
                 continue
             if p.scene not in scenes:
-                scenes[p.scene] = (_rgb(DATA / AUTZEN, 1.0)[0] if p.scene == "autzen"
-                                   else _rgb(years[int(p.scene)])[0])
-            y, x = (r - lo) * SLOT_M, (c - lo) * SLOT_M
-            canvas[y: y + SLOT_M, x: x + SLOT_M] = render_piece(scenes[p.scene], p, piece_rng)
-    del rng
-    y, x = (c0 - lo) * SLOT_M, (c0 - lo) * SLOT_M
-    th, tw = true_img.shape[:2]
-    canvas[y: y + 2 * SLOT_M, x: x + 2 * SLOT_M] = 0
-    canvas[y: y + th, x: x + tw] = true_img
+                scenes[p.scene] = scene_image(p.scene, st.m_per_px)
+            y, x = (r - lo) * slot, (c - lo) * slot
+            canvas[y: y + slot, x: x + slot] = render_piece(scenes[p.scene], p, np.random.default_rng([seed, r, c]),
+                                                            slot)
+    y, x = (r0 - lo) * slot, (c0 - lo) * slot
+    th, tw = st.image.shape[:2]
+    canvas[y: y + tr * slot, x: x + tc * slot] = 0
+    canvas[y: y + th, x: x + tw] = st.image
     alpha = np.where(canvas.any(axis=2), 255, 0).astype(np.uint8)
-    ul_e, ul_n = tf.c - x, tf.f + y  # the true place keeps its georeference at 1 m/px
+    u = st.units_per_px
+    ul_e, ul_n = st.ul[0] - x * u, st.ul[1] + y * u  # the true place keeps its georeference
     with rasterio.open(out.with_suffix(".tmp.tif"), "w", driver="GTiff", width=canvas.shape[1],
-                       height=canvas.shape[0], count=4, dtype="uint8", crs=crs,
-                       transform=Affine(1.0, 0.0, ul_e, 0.0, -1.0, ul_n), tiled=True, blockxsize=512,
+                       height=canvas.shape[0], count=4, dtype="uint8", crs=st.crs,
+                       transform=Affine(u, 0.0, ul_e, 0.0, -u, ul_n), tiled=True, blockxsize=512,
                        blockysize=512, compress="deflate") as ds:
         ds.write(np.moveaxis(canvas, -1, 0), [1, 2, 3])
         ds.write(alpha, 4)
@@ -264,12 +318,13 @@ def measure(pack: Path, views: list[Any], mode: str, prior_sigma_m: float = 0.0,
                       vlad30 / n if mode == "known" else float("nan"))
 
 
-def flight_rows(work: Path, pack: Path, flights: str) -> list[dict[str, Any]]:
-    """``bench/integrity.py``'s rows ``flights`` (independent NAIP flight rows: their map is the NAIP 2014 pack)
-    run by ``foundloc run`` as shipped on ``pack`` instead; their metrics."""
+def flight_rows(work: Path, pack: Path, flights: str, key: str = "naip2014") -> list[dict[str, Any]]:
+    """``bench/integrity.py``'s rows ``flights`` (rows whose map is its pack ``key``: ``naip2014`` for the
+    independent NAIP flight, ``autzen`` for the Autzen one) run by ``foundloc run`` as shipped on ``pack``
+    instead; their metrics."""
     out = work / "runs" / pack.stem
     js = out / "integrity.json"
-    cmd = [sys.executable, str(REPO / "bench" / "integrity.py"), "--flights", flights, "--pack", f"naip2014={pack}",
+    cmd = [sys.executable, str(REPO / "bench" / "integrity.py"), "--flights", flights, "--pack", f"{key}={pack}",
            "--work", str(out), "--json", str(js)]
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
     return list(json.loads(js.read_text())["rows"])
@@ -298,6 +353,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--work", type=Path, default=REPO / "build" / "scale-vpr")
     ap.add_argument("--workers", type=int, default=1, help="mapbuild build --workers")
     ap.add_argument("--maps-only", action="store_true", help="make and build the maps, measure nothing")
+    ap.add_argument("--autzen", action="store_true",
+                    help="also a map of each area around Autzen (one acquisition: its flight rows only)")
+    ap.add_argument("--autzen-flights", default="ind-autzen,ind-autzen-nocompass",
+                    help="bench/integrity.py rows run on the Autzen maps")
     ap.add_argument("--queries", type=int, default=60, help="views of the query year per map and mode")
     ap.add_argument("--region-min-tiles", type=int, default=None,
                     help="RegionConf.min_pack_tiles for the prior modes (default: the product's)")
@@ -314,10 +373,11 @@ def main(argv: list[str] | None = None) -> int:
           "NAIP years and Autzen as distractors; defaults checked here: verify.heading_search_mpx, "
           "verify.whole_map_mpx, vpr.memory_mb.\n", flush=True)
     largest = max(layout_slots(100.0), layout_slots(max(areas)))
-    for a in areas:
-        tif = make_map(args.work, a, largest)
-        pack, secs = build(args.work, tif, args.workers)
-        print(f"{a:g} km^2: {tif.name} -> {pack.name} ({secs:.0f} s)", flush=True)
+    for where in ("naip", "autzen") if args.autzen else ("naip",):
+        for a in areas:
+            tif = make_map(args.work, a, largest, where=where)
+            pack, secs = build(args.work, tif, args.workers)
+            print(f"{a:g} km^2: {tif.name} -> {pack.name} ({secs:.0f} s)", flush=True)
     if args.maps_only:
         return 0
     modes = [m for m in args.modes.split(",") if m]
@@ -332,7 +392,7 @@ def main(argv: list[str] | None = None) -> int:
         print("|---|---|---|---|---|---|---|---|---|---|---|")
     views = None
     for a in areas:
-        pack = args.work / "packs" / f"scale_{layout_slots(a)}x{layout_slots(a)}.fpack"
+        pack = args.work / "packs" / f"{LAYOUT}_{layout_slots(a)}x{layout_slots(a)}.fpack"
         n_tiles, km2 = pack_km2(pack)
         if views is None:
             from runtime.pack import MapPack
@@ -346,15 +406,20 @@ def main(argv: list[str] | None = None) -> int:
             print(f"| {km2:.1f} km² | {n_tiles} | {pack_bytes(pack) / 1e9:.2f} GB | {mode} | {m.r1:.2f} | {m.r5:.2f} "
                   f"| {v30} | {pct(m.ms, 50):.0f} / {pct(m.ms, 90):.0f} | {pct(m.screen_ms, 50):.0f} | {per_km2:.3f} "
                   f"| {m.regional:.0%} |", flush=True)
-    if args.flights:
+    if args.flights or args.autzen:
         print("\n`foundloc run` as shipped, scored like `bench/integrity.py` (the flight's map year is 2014):\n")
         print("| map | flight | first fix | confidently wrong | max error while aligned | σ-consistency "
               "| VPR keyframes done / skipped |")
         print("|---|---|---|---|---|---|---|")
-        for a in areas:
-            pack = args.work / "packs" / f"scale_{layout_slots(a)}x{layout_slots(a)}.fpack"
+        jobs = [(f"{LAYOUT}_{layout_slots(a)}x{layout_slots(a)}", "naip2014", args.flights) for a in areas
+                if args.flights]
+        if args.autzen:
+            jobs += [(f"{LAYOUT}-autzen_{layout_slots(a)}x{layout_slots(a)}", "autzen", args.autzen_flights)
+                     for a in areas]
+        for name, key, flights in jobs:
+            pack = args.work / "packs" / f"{name}.fpack"
             km2 = pack_km2(pack)[1]
-            for row in flight_rows(args.work, pack, args.flights):
+            for row in flight_rows(args.work, pack, flights, key):
                 m, c = row["metrics"], row["counts"]
                 ff = m["time_to_first_fix_s"]
                 print(f"| {km2:.1f} km² | {row['row']} | {'none' if ff is None else f'{ff:.1f} s'} "

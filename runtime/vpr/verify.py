@@ -75,10 +75,10 @@ class VerifyConf:
     whole_map_mpx: float = 64.0
     screen_block_px: int = 1024  # FFT size of a screen block (maps and regions that fit are one block)
     screen_cache_mb: float = 256.0  # block spectra kept between queries (12.6 MB per 1024 px block)
-    # the heading search correlates the view at every ``heading_search_deg`` step with the whole map: about
-    # 1.3 s of one core per megapixel for 24 headings (bench/scale_vpr.py, NAIP and Autzen at 1 m/px), so on
-    # maps above this many megapixels at the coarse size (about 17 km^2) it would cost over 10 s per keyframe,
-    # and VLAD over ``n_rotations`` headings is used instead
+    # the heading search correlates the view at every ``heading_search_deg`` step with the whole map: 0.8-1.3 s
+    # of one core per megapixel for 24 headings (bench/scale_vpr.py: NAIP at 1 m/px among NAIP and Autzen
+    # look-alikes, 1 and 9.4 km^2), so on maps above this many megapixels at the coarse size (about 17 km^2) it
+    # would cost 7-10 s or more per keyframe, and VLAD over ``n_rotations`` headings is used instead
     heading_search_mpx: float = 8.0
     coarse_k: int = 120  # VLAD candidates screened one by one on larger maps; at most top_k turns the screen off
     coarse_view_px: int = 40  # the screen's working size: 64 px was within noise at twice the cost
