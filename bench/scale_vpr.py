@@ -407,7 +407,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"| {v30} | {pct(m.ms, 50):.0f} / {pct(m.ms, 90):.0f} | {pct(m.screen_ms, 50):.0f} | {per_km2:.3f} "
                   f"| {m.regional:.0%} |", flush=True)
     if args.flights or args.autzen:
-        print("\n`foundloc run` as shipped, scored like `bench/integrity.py` (the flight's map year is 2014):\n")
+        print("\n`foundloc run` as shipped on these maps, scored like `bench/integrity.py` (its rows' flights; "
+              "the NAIP flight's map year is 2014):\n")
         print("| map | flight | first fix | confidently wrong | max error while aligned | σ-consistency "
               "| VPR keyframes done / skipped |")
         print("|---|---|---|---|---|---|---|")
@@ -421,10 +422,10 @@ def main(argv: list[str] | None = None) -> int:
             km2 = pack_km2(pack)[1]
             for row in flight_rows(args.work, pack, flights, key):
                 m, c = row["metrics"], row["counts"]
-                ff = m["time_to_first_fix_s"]
+                ff, mx, sc = m["time_to_first_fix_s"], m["max_error_aligned_m"], m["sigma_consistency"]
                 print(f"| {km2:.1f} km² | {row['row']} | {'none' if ff is None else f'{ff:.1f} s'} "
-                      f"| {m['confidently_wrong_s']:.1f} s | {m['max_error_aligned_m'] or 0:.1f} m "
-                      f"| {m['sigma_consistency'] if m['sigma_consistency'] is not None else float('nan'):.1%} "
+                      f"| {m['confidently_wrong_s']:.1f} s | {'n/a' if ff is None or mx is None else f'{mx:.1f} m'} "
+                      f"| {'n/a' if ff is None or sc is None else f'{sc:.1%}'} "
                       f"| {c.get('retrievals', 0)} / {c.get('keyframes_dropped', 0)} |", flush=True)
     return 0
 
