@@ -277,12 +277,12 @@ def measure(pack: Path, views: list[Any], mode: str, prior_sigma_m: float = 0.0,
     (:class:`runtime.vpr.large.RegionSearch`, a prior that far off the truth) and the verification."""
     from runtime.features.tuning import tune_process
     from runtime.timing import StageClock
-    from runtime.vpr.large import RegionSearch
+    from runtime.vpr.large import RegionConf, RegionSearch
     from runtime.vpr.retrieval import Retriever
 
     r = Retriever.from_pack(pack, threads=1)
     tune_process(1)
-    region = RegionSearch(r.index, r.pack.grid, r.pack.tiles, *([region_conf] if region_conf is not None else []))
+    region = RegionSearch(r.index, r.pack.grid, r.pack.tiles, region_conf or RegionConf())
     rng = np.random.default_rng(seed)
     hits1 = hits5 = regional = vlad30 = 0
     ms: list[float] = []

@@ -306,7 +306,11 @@ def test_a_large_exact_index_holds_float16_and_finds_the_same(brighton_pack: Pat
     q = np.asarray(MapPack.open(brighton_pack).load("vpr/descriptors")[:3], np.float32)
     q += np.random.default_rng(0).normal(0, 0.01, q.shape).astype(np.float32)
     (ia, sa), (ib, sb) = small.search(q, n), half.search(q, n)
-    assert np.array_equal(ia, ib) and np.allclose(sa, sb, atol=1e-5)
+    for row in range(len(q)):  # every tile's cosine alike (order-free: near-ties may swap between kernels)
+        a = dict(zip(ia[row].tolist(), sa[row].tolist(), strict=True))
+        b = dict(zip(ib[row].tolist(), sb[row].tolist(), strict=True))
+        assert a.keys() == b.keys() and all(abs(a[i] - b[i]) < 1e-5 for i in a)
+        assert ia[row, 0] == ib[row, 0] == row  # the tile itself, far ahead of the rest
 
 
 def test_a_pack_over_the_memory_budget_is_refused_naming_the_option(brighton_pack: Path) -> None:
