@@ -371,7 +371,8 @@ def main(argv: list[str] | None = None) -> int:
     areas = sorted(float(a) for a in (args.areas or "1,10,25").split(","))
     print("Chosen on and measured on real imagery only: NAIP 2014 (the map) and 2012 (the views) at 1 m/px, with "
           "NAIP years and Autzen as distractors; defaults checked here: verify.heading_search_mpx, "
-          "verify.whole_map_mpx, vpr.memory_mb.\n", flush=True)
+          "verify.whole_map_mpx, vpr.memory_mb, and with --flights the strip search of large maps "
+          "(pipeline.strip.max_map_mpx, coarse_m_per_px, coarse_min_ratio).\n", flush=True)
     largest = max(layout_slots(100.0), layout_slots(max(areas)))
     for where in ("naip", "autzen") if args.autzen else ("naip",):
         for a in areas:

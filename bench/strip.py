@@ -43,15 +43,18 @@ import integrity as ib  # noqa: E402  (the shared maps, packs, flights and scori
 TARGET_FIX_S, TARGET_FIX_NOCOMPASS_S, TARGET_ERR_M = 60.0, 90.0, 5.0
 RIGHT_M = 15.0  # a strip match within this of the truth is right (the false-fix floor of bench/integrity.py)
 SEPARATIONS_M = (80.0, 120.0, 150.0, 200.0)
-RATIOS = (1.15, 1.3, 1.5)
-SURVEY_WINDOWS_M = (200.0, 150.0)  # mosaic lengths surveyed (the first is the default's)
+RATIOS = (1.15, 1.3, 1.5, 1.6)  # 1.5: the exact search's min_ratio; 1.6: the coarse-to-fine search's
+# surveys: (name, mosaic length, coarse to fine); the first is the default's. The coarse-to-fine survey searches
+# these small maps as maps over pipeline.strip.max_map_mpx are searched: the same strips, the other search
+SURVEYS = (("200", 200.0, False), ("150", 150.0, False), ("200-c2f", 200.0, True))
 
 
-def survey_conf(window_m: float) -> dict[str, Any]:
+def survey_conf(window_m: float, coarse_to_fine: bool = False) -> dict[str, Any]:
     """Every match a full-yaw search, no fix taken: the fix's distance out of reach."""
-    return {"pipeline": {"strip": {"aligned_range_deg": 180.0, "window_m": window_m,
-                                   "min_track_m": min(150.0, window_m)},
-                         "fusion": {"strip": {"separation_m": 1e6}}}}
+    strip: dict[str, Any] = {"aligned_range_deg": 180.0, "window_m": window_m, "min_track_m": min(150.0, window_m)}
+    if coarse_to_fine:
+        strip["max_map_mpx"] = 1e-3
+    return {"pipeline": {"strip": strip, "fusion": {"strip": {"separation_m": 1e6}}}}
 BASELINES = ("vio-ip", "vpr-only", "nf")
 
 
@@ -214,15 +217,15 @@ def measure(ctx: ib.Ctx, p: Pair) -> dict[str, Any]:
 
     res["window_drift"] = window_drift(full, flight, pack, StripConf().window_m)
     res["surveys"], res["nulls"] = {}, {}
-    for w in SURVEY_WINDOWS_M:
-        tag = "" if w == SURVEY_WINDOWS_M[0] else f"-w{w:.0f}"
+    for key, w, c2f in SURVEYS:
+        tag = "" if key == SURVEYS[0][0] else ("-c2f" if c2f else f"-w{w:.0f}")
         conf = ctx.work / f"strip-survey{tag}.json"
-        conf.write_text(json.dumps(survey_conf(w)))
+        conf.write_text(json.dumps(survey_conf(w, c2f)))
         sv = run(ctx, f"{p.name}-survey{tag}", nocompass, pack, [*odo, "--conf", str(conf)])
-        res["surveys"][f"{w:.0f}"] = strip_matches(sv, nocompass, pack)
+        res["surveys"][key] = strip_matches(sv, nocompass, pack)
         if p.null:
             nl = run(ctx, f"{p.name}-null{tag}", nocompass, mirrored_pack(ctx, p.pack), [*odo, "--conf", str(conf)])
-            res["nulls"][f"{w:.0f}"] = strip_matches(nl, nocompass, pack, truth=False)
+            res["nulls"][key] = strip_matches(nl, nocompass, pack, truth=False)
     return res
 
 
@@ -263,8 +266,8 @@ def scales(matches: list[dict[str, Any]]) -> str:
 def survey_table(results: list[dict[str, Any]]) -> str:
     lines = ["| pair | window m | matches | right (<= 15 m) | ratio of right: min / median | ratio of wrong: max | "
              "null (mirrored map) ratio max | err of right m: median / max | VIO drift over a window m: "
-             "median / max |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "median / max | CPU ms per match: p50 / max |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in results:
         if "error" in r:
             continue
@@ -284,7 +287,9 @@ def survey_row(r: dict[str, Any], w: str, sv: list[dict[str, Any]]) -> str:
             f"{fmt(max(null, default=None), '.2f') if null is not None else '-'} | "
             f"{fmt(float(np.median([s['err_m'] for s in right])) if right else None, '.1f')} / "
             f"{fmt(max((s['err_m'] for s in right), default=None), '.1f')} | "
-            f"{fmt(r['window_drift']['median_m'], '.1f')} / {fmt(r['window_drift']['max_m'], '.1f')} |")
+            f"{fmt(r['window_drift']['median_m'], '.1f')} / {fmt(r['window_drift']['max_m'], '.1f')} | "
+            f"{fmt(float(np.median([s['cpu_ms'] for s in sv])) if sv else None, '.0f')} / "
+            f"{fmt(max((s['cpu_ms'] for s in sv), default=None), '.0f')} |")
 
 
 def rule_table(results: list[dict[str, Any]]) -> str:
@@ -293,7 +298,7 @@ def rule_table(results: list[dict[str, Any]]) -> str:
     head = ("| window m | ratio | separation m | " + " | ".join(r["pair"] for r in ok)
             + " | wrong confirmations | confirmations on the mirrored maps |")
     lines = [head, "|---:|---:|---:|" + "---:|" * (len(ok) + 2)]
-    for w in (f"{w:.0f}" for w in SURVEY_WINDOWS_M):
+    for w, _, _ in SURVEYS:
         for q in RATIOS:
             for sep in SEPARATIONS_M:
                 cells, wrong, null = [], 0, 0
@@ -355,7 +360,9 @@ def main(argv: list[str] | None = None) -> int:
     print(title() + "\n")
     print(main_table(results) + "\n")
     print("Survey: every strip match of the flight as a full-yaw search, no fix taken (no compass). Ratio: the peak "
-          "over the best distinct hypothesis; accepted at `pipeline.strip.min_ratio`.\n")
+          "over the best distinct hypothesis; accepted at `pipeline.strip.min_ratio`. Window `200-c2f`: the same "
+          "strips searched coarse to fine (as maps over `pipeline.strip.max_map_mpx` are; the ratio then among the "
+          "refined hypotheses).\n")
     print(survey_table(results) + "\n")
     print("The confirmation rule (`pipeline.fusion.strip`) replayed on the surveys: first confirmation, s of flight "
           "(its error).\n")

@@ -113,6 +113,7 @@ def test_strip_matches_are_recorded_and_the_accepted_ones_are_right(world: dict[
     doc = json.loads((full_run / "run.json").read_text())
     counts = doc["counts"]["strip"]
     assert counts["matches"] >= 3  # one every 40 m of track from 150 m on
+    assert counts["search"] == "exact"  # a small map: every placement and yaw at the strip's resolution
     rows = np.atleast_1d(np.genfromtxt(full_run / STRIPS_CSV, delimiter=",", names=True))
     assert len(rows) == counts["matches"] and int(rows["accepted"].sum()) == counts["accepted"]
     assert np.all(np.diff(rows["travel_m"]) > 0) and np.all(rows["track_m"] >= 150.0)

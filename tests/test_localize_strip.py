@@ -4,6 +4,7 @@ same place photographed in 2020 are mosaicked along a track in an odometry frame
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -14,11 +15,13 @@ from mapbuild import build
 from runtime.localize.fusion import Fusion, FusionConf
 from runtime.localize.strip import (
     LocalMosaic,
+    Search,
     StripConf,
     StripEvidence,
     StripFixConf,
     StripMatch,
     StripMatcher,
+    StripTracker,
     check_conf,
 )
 from runtime.pack import MapPack
@@ -27,6 +30,8 @@ from tests.test_vpr_verify import NAIP, TILE, _view
 
 MPP = 10.0  # the strip's resolution over 5 m/px imagery (the product's 2 m/px over 1 m/px, scaled)
 CONF = StripConf(m_per_px=MPP, window_m=2100.0, min_track_m=0.0, step_deg=4.0, exclusion_m=150.0)
+# the same map searched coarse to fine (as maps over max_map_mpx are), the coarse stage at twice the pixel
+COARSE = replace(CONF, max_map_mpx=1e-3, coarse_m_per_px=2 * MPP, coarse_step_deg=8.0, coarse_candidates=32)
 
 
 def _mirrored(src: Path, dst: Path) -> Path:
@@ -94,6 +99,61 @@ def test_a_strip_of_another_year_finds_its_place_and_yaw_over_every_yaw(
     assert abs((math.degrees(m.yaw_map_odom) - yaw_deg + 180) % 360 - 180) <= 1.5 * CONF.step_deg
     assert float(np.linalg.norm(m.en_map - track[-1])) < 3 * MPP
     assert m.accepted and m.ratio >= CONF.min_ratio
+
+
+@pytest.mark.parametrize("yaw_deg", [37.0, 212.0])
+def test_the_coarse_to_fine_search_finds_what_the_exact_search_finds(
+    packs: dict, raster_2020: tuple, yaw_deg: float
+) -> None:
+    track = _track(packs["true"])
+    strip = _strip(raster_2020, track, yaw_deg).render()
+    assert strip is not None
+    exact = StripMatcher(packs["true"], CONF).match(strip)
+    matcher = StripMatcher(packs["true"], COARSE)
+    m = matcher.match(strip)
+    assert exact is not None and m is not None and matcher.search is Search.COARSE_TO_FINE
+    assert m.search is Search.COARSE_TO_FINE and m.record()["search"] == "coarse-to-fine"
+    assert m.full_search and m.n_yaws == 45  # every coarse yaw
+    assert abs((math.degrees(m.yaw_map_odom) - yaw_deg + 180) % 360 - 180) <= 1.5 * CONF.step_deg
+    assert float(np.linalg.norm(m.en_map - track[-1])) < 3 * MPP
+    assert m.accepted and m.ratio >= COARSE.coarse_min_ratio
+    # the exact search's pose and peak, to the sub-pixel phase of the turned strip (another canvas)
+    assert math.degrees(m.yaw_map_odom) == pytest.approx(math.degrees(exact.yaw_map_odom), abs=CONF.step_deg)
+    assert float(np.linalg.norm(m.en_map - exact.en_map)) <= 1.5 * MPP
+    assert m.peak == pytest.approx(exact.peak, abs=0.05)
+
+
+def test_the_coarse_to_fine_search_over_a_map_of_somewhere_else_is_not_accepted(
+    packs: dict, raster_2020: tuple
+) -> None:
+    strip = _strip(raster_2020, _track(packs["true"]), 37.0).render()
+    assert strip is not None
+    m = StripMatcher(packs["mirror"], COARSE).match(strip)
+    assert m is not None and m.search is Search.COARSE_TO_FINE
+    assert not m.accepted and m.ratio < COARSE.coarse_min_ratio
+
+
+def test_a_narrow_coarse_to_fine_search_stays_near_the_yaw_it_is_given(packs: dict, raster_2020: tuple) -> None:
+    strip = _strip(raster_2020, _track(packs["true"]), 37.0).render()
+    assert strip is not None
+    m = StripMatcher(packs["true"], COARSE).match(strip, 40.0, 8.0)
+    assert m is not None and not m.full_search and m.n_yaws == 3  # 40 +- 8 at 8-degree coarse steps
+    assert abs(math.degrees(m.yaw_map_odom) - 37.0) <= CONF.step_deg
+
+
+def test_a_map_too_large_for_the_coarse_stage_turns_strip_matching_off_by_name(
+    packs: dict, raster_2020: tuple
+) -> None:
+    from runtime.camera import PinholeRadTan
+
+    strip = _strip(raster_2020, _track(packs["true"]), 37.0).render()
+    assert strip is not None
+    conf = replace(COARSE, max_coarse_mpx=1e-3)
+    tracker = StripTracker(packs["true"], PinholeRadTan(640, 512, 400.0, 400.0, 320.0, 256.0), conf)
+    assert tracker.search is None  # not known before the first match
+    assert tracker.matcher.match(strip) is None
+    assert tracker.matcher.refused is not None and "pipeline.strip.max_coarse_mpx" in tracker.matcher.refused
+    assert tracker.search is not None and tracker.search.startswith("off: ")
 
 
 @pytest.mark.parametrize("odom_scale", [1.0, 1 / 1.03])

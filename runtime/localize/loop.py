@@ -297,6 +297,8 @@ class FrameLoop:
         """An accepted strip match as the keyframe's fix (it replaces a registration that disagrees with it:
         the strip is the stronger evidence, the registration the finer), its yaw the next queries' heading."""
         m, st = r.strip, self.state
+        if r.strip_search is not None:
+            st.strip.search = r.strip_search
         if m is None:
             return None
         st.strip.add(m)

@@ -76,6 +76,7 @@ class QueryResult:
     region: dict[str, Any] | None = None  # SearchOutcome.record(): how the region search answered
     registration: RegistrationOutcome | None = None  # None: not attempted
     strip: StripMatch | None = None  # the match of the strip this keyframe ends (None: none was due)
+    strip_search: str | None = None  # how strip matching searches the map (StripTracker.search)
     # (cpu_s, wall_s) per stage of the query (runtime.timing.StageClock): what the profile of a run sums
     stages: dict[str, tuple[float, float]] = field(default_factory=dict)
 
@@ -213,7 +214,8 @@ def make_query(pack: Any, flight: Any, conf: PipelineConf | RunConf) -> Callable
         if strips is not None:
             with clock("strip"):
                 strip = _strip(strips, job)
-        return QueryResult(tid, sc, en, source, yaws[best], job.agl_m, found.record(), reg, strip, clock.stages)
+        return QueryResult(tid, sc, en, source, yaws[best], job.agl_m, found.record(), reg, strip,
+                           None if strips is None else strips.search, clock.stages)
 
     return query
 

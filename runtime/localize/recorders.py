@@ -74,7 +74,7 @@ class StripLog:
     when strip matching runs; ``out`` None: nowhere)."""
 
     HEADER = ("timestamp_ns,easting,northing,std_e,std_n,yaw_map_odom_deg,peak,runner_up,accepted,full_search,"
-              "n_yaws,track_m,cpu_ms,odom_x,odom_y,travel_m,scale\n")
+              "n_yaws,track_m,cpu_ms,odom_x,odom_y,travel_m,scale,search\n")
 
     def __init__(self, out: Path | None) -> None:
         self.errors = 0
@@ -92,7 +92,7 @@ class StripLog:
             self._f.write(f"{m.t_ns},{m.en_map[0]:.3f},{m.en_map[1]:.3f},{sd[0]:.3f},{sd[1]:.3f},"
                           f"{math.degrees(m.yaw_map_odom):.3f},{m.peak:.5f},{m.runner_up:.5f},{int(m.accepted)},"
                           f"{int(m.full_search)},{m.n_yaws},{m.track_m:.1f},{1e3 * m.cpu_s:.1f},{m.p_odom[0]:.3f},"
-                          f"{m.p_odom[1]:.3f},{m.travel_m:.1f},{m.scale:.3f}\n")
+                          f"{m.p_odom[1]:.3f},{m.travel_m:.1f},{m.scale:.3f},{m.record()['search']}\n")
             self._f.flush()
         except OSError:
             self.errors += 1

@@ -25,7 +25,15 @@ Memory: at most ``max_keyframes`` views of ``view_px``-square at ``m_per_px`` (6
 planes of the padded map: about 30 MB for 1 km^2). CPU per match: one mosaic, and per yaw tried one rotation,
 one orientation field and five FFTs of the map padded by half the strip's diagonal (``bench/realtime.py``
 reports the ms per match).
-The matcher refuses maps whose padded spectrum exceeds ``max_map_mpx`` (it then stays off).
+
+Maps whose padded map exceeds ``max_map_mpx`` are searched coarse to fine (:class:`Search`): every yaw and
+placement at ``coarse_m_per_px`` over the map in blocks (:class:`runtime.vpr.screen.MapScreen`, cost linear in
+the area, memory bounded by ``screen_cache_mb``), then the ``coarse_candidates`` best distinct hypotheses at
+``m_per_px`` near their place and yaw. The acceptance ratio is then the best refined hypothesis over the
+other refined ones, which miss sharp fine rivals whose coarse score is low: its ratios run higher than the
+exact search's, for wrong matches too (1.42 at most over five mirrored maps against 1.29), so it has its own
+threshold, ``coarse_min_ratio`` (docs/design/strip.md, "Large maps"). Beyond ``max_coarse_mpx`` at the coarse
+resolution the matcher stays off (``run.json`` ``counts.strip.search`` says why).
 Pure image math on arrays plus the pack's stored overview; no threads.
 """
 
@@ -36,6 +44,7 @@ import math
 import time
 from collections import deque
 from dataclasses import dataclass, field, replace
+from enum import Enum
 from typing import Any
 
 import cv2
@@ -44,6 +53,7 @@ from numpy.typing import NDArray
 
 from runtime.localize.alignment import Alignment
 
+F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
 U8 = NDArray[np.uint8]
 Mask = NDArray[np.bool_]
@@ -57,7 +67,13 @@ class StripConf:
     four other years and mirrored copies of them; flights simulated over two more years), not on generated
     maps: at 2 m/px and 3-degree yaw steps windows from 150 m of track on put the newest keyframe within 8 m
     and the yaw within 3 deg once they held ground flown after take-off (150 m windows were no earlier right
-    than 200 m ones, and less precise); at 3-4 m/px windows shorter than 300-400 m matched a wrong place."""
+    than 200 m ones, and less precise); at 3-4 m/px windows shorter than 300-400 m matched a wrong place.
+
+    The coarse-to-fine search of maps over ``max_map_mpx`` (docs/design/strip.md, "Large maps"), on the same
+    strips of three flights as the exact search, over the 2014 map, mirrored maps of five years and the 105 km^2
+    map of ``bench/scale_vpr.py``: at 8 m/px the true pose ranked 259th-1383rd among the coarse hypotheses at
+    105 km^2, at 4 m/px first; ``coarse_min_ratio`` is above every mirrored-map ratio (1.42) by the exact
+    search's relative margin (1.5 over 1.35)."""
 
     enabled: bool = True
     m_per_px: float = 2.0  # mosaic and map resolution
@@ -75,14 +91,21 @@ class StripConf:
     sigma_px: float = 1.5  # std per axis of an accepted match's position (mosaic pixels; measured 1-3.5 px)
     scale_step: float = 0.03  # the scale check: scales 1 +- this tried at the best yaw (0: none)
     max_keyframes: int = 64  # memory bound of the mosaic
-    max_map_mpx: float = 6.0  # the padded map spectrum's size limit (megapixels at m_per_px)
+    max_map_mpx: float = 2.0  # the exact search's limit (padded megapixels at m_per_px); above: coarse to fine
+    coarse_m_per_px: float = 4.0  # the coarse stage's resolution (a whole multiple of m_per_px, rounded)
+    coarse_step_deg: float = 6.0  # the coarse stage's yaw step
+    coarse_candidates: int = 64  # distinct (place, yaw) hypotheses of the coarse stage refined at m_per_px
+    coarse_min_ratio: float = 1.6  # min_ratio of a coarse-to-fine search (its rivals are the refined ones)
+    max_coarse_mpx: float = 64.0  # the coarse stage's limit (padded megapixels at coarse_m_per_px); above: off
+    screen_cache_mb: float = 256.0  # block spectra kept per resolution (maps over max_map_mpx)
 
 
 def check_conf(conf: StripConf, where: str = "pipeline.strip") -> None:
     """Refuse settings no match can use, naming them as ``where.FIELD``."""
     from runtime.errors import ConfigError
 
-    for name in ("m_per_px", "window_m", "step_deg", "min_ratio", "max_map_mpx", "sigma_px"):
+    for name in ("m_per_px", "window_m", "step_deg", "min_ratio", "max_map_mpx", "sigma_px", "coarse_m_per_px",
+                 "coarse_step_deg", "max_coarse_mpx", "screen_cache_mb", "coarse_min_ratio"):
         v = getattr(conf, name)
         if not (math.isfinite(v) and v > 0):
             raise ConfigError(f"{where}.{name}", f"must be a finite number > 0, got {v}")
@@ -104,6 +127,8 @@ def check_conf(conf: StripConf, where: str = "pipeline.strip") -> None:
         raise ConfigError(f"{where}.scale_step", f"must be in [0, 0.5), got {conf.scale_step}")
     if conf.max_keyframes < 2:
         raise ConfigError(f"{where}.max_keyframes", f"too small: {conf.max_keyframes} (at least 2)")
+    if conf.coarse_candidates < 2:
+        raise ConfigError(f"{where}.coarse_candidates", f"too small: {conf.coarse_candidates} (at least 2)")
 
 
 @dataclass(frozen=True)
@@ -145,6 +170,7 @@ class StripMatch:
     cpu_s: float
     travel_m: float = 0.0  # odometry track from the odometry frame's start to the newest keyframe
     scale: float = 1.0  # map metres per odometry metre that correlated best (the VIO's scale, checked)
+    search: Search | None = None  # how the map was searched (None: exact)
 
     @property
     def ratio(self) -> float:
@@ -161,6 +187,7 @@ class StripMatch:
             "track_m": round(self.track_m, 1),
             "cpu_ms": round(1e3 * self.cpu_s, 1),
             "scale": self.scale,
+            "search": (self.search or Search.EXACT).value,
         }
 
 
@@ -252,6 +279,7 @@ class StripCounts:
     accepted: int = 0
     full_searches: int = 0  # matches over every yaw (no trusted alignment yet)
     cpu_ms: list[float] = field(default_factory=list)
+    search: str | None = None  # how the map is searched (Search's value), or "off: " and why (a map too large)
 
     def add(self, m: StripMatch) -> None:
         self.matches += 1
@@ -267,6 +295,7 @@ class StripCounts:
             "full_searches": self.full_searches,
             "cpu_ms_p50": round(float(np.median(cpu)), 1) if cpu.size else None,
             "cpu_ms_max": round(float(cpu.max()), 1) if cpu.size else None,
+            "search": self.search,
         }
 
 
@@ -332,78 +361,210 @@ class LocalMosaic:
         )
 
 
+class Search(Enum):
+    """How a strip is searched over the map (``strips.csv`` ``search``)."""
+
+    EXACT = "exact"  # every placement and yaw at m_per_px (padded maps up to max_map_mpx)
+    COARSE_TO_FINE = "coarse-to-fine"  # every placement and yaw at coarse_m_per_px, the best refined
+
+
+@dataclass(frozen=True)
+class _Peak:
+    """One hypothesis of the search: its correlation, yaw (degrees), the newest keyframe's padded map pixel at
+    ``m_per_px`` and the best correlation of its own surface away from it (-1: not searched)."""
+
+    peak: float
+    yaw: float
+    at: F64
+    second: float = -1.0
+
+
 class StripMatcher:
-    """Correlates strips with the whole map of one pack at ``m_per_px`` (the map's spectrum built on first use)."""
+    """Correlates strips with the whole map of one pack at ``m_per_px``. Up to ``max_map_mpx`` every placement
+    and yaw is scored at that resolution (:attr:`Search.EXACT`); larger maps are searched coarse to fine
+    (:attr:`Search.COARSE_TO_FINE`): every placement and yaw at ``coarse_m_per_px`` and ``coarse_step_deg``,
+    block by block, then the ``coarse_candidates`` best distinct hypotheses again at ``m_per_px`` near their
+    place and yaw. The acceptance ratio is then taken among the refined hypotheses (measured against the exact
+    search's on the same strips: ``bench/strip.py``)."""
 
     def __init__(self, pack: Any, conf: StripConf) -> None:
         check_conf(conf)
         self.pack = pack
         self.conf = conf
-        self._specs: dict[int, Any] = {}  # by padding
-        self._raster: Any = None
+        self._screens: dict[tuple[float, int], Any] = {}  # by (m_per_px, padding)
+        self._rasters: dict[float, Any] = {}
         self.refused: str | None = None  # why the matcher is off (a map too large), once known
+        self.search: Search | None = None  # how this map is searched, once known
+        self._coarse_k = max(1, int(round(conf.coarse_m_per_px / conf.m_per_px)))  # coarse pixel, in fine ones
 
     def match(self, strip: Strip, yaw_deg: float | None = None, range_deg: float | None = None) -> StripMatch | None:
         """The strip's best map pose over the yaws ``yaw_deg +- range_deg`` (default: every yaw); None when the
         map is too large for the matcher or the strip too small to correlate."""
-
         c0 = time.thread_time()
         c = self.conf
         rng = c.yaw_range_deg if range_deg is None or yaw_deg is None else min(float(range_deg), 180.0)
         centre = 0.0 if yaw_deg is None else float(yaw_deg)
-        n_side = int(math.floor(rng / c.step_deg + 1e-9))
-        yaws = centre + c.step_deg * np.arange(-n_side, n_side + 1)
-        if rng >= 180.0:
-            yaws = np.arange(0.0, 360.0, c.step_deg)
-        spec = self._spectrum(strip)
-        if spec is None or int(strip.valid.sum()) < 64:
+        search = self._search_for(strip)
+        if search is None or int(strip.valid.sum()) < 64:
             return None
         px_new = strip.odom_to_px(strip.p_odom)
-        peaks: list[tuple[float, float, F64, float]] = []  # (peak, yaw, newest keyframe's padded map px, 2nd)
-        for yaw in yaws:
-            peak, at, ncc, (ix, iy) = self._place(spec, strip, px_new, float(yaw), 1.0)
-            peaks.append((peak, float(yaw), at, _second_peak(ncc, ix, iy, c.exclusion_m / c.m_per_px)))
+        if search is Search.EXACT:
+            screen = self._screen(c.m_per_px, self._pad(strip.valid.shape), whole=True)
+            peaks = self._exact(screen, strip, px_new, _yaw_grid(centre, rng, c.step_deg))
+            n_yaws = len(peaks)
+        else:
+            screen = self._screen(c.m_per_px, self._pad(strip.valid.shape), whole=False)
+            coarse_yaws = _yaw_grid(centre, rng, c.coarse_step_deg)
+            peaks = self._coarse_to_fine(screen, strip, px_new, coarse_yaws, centre, rng)
+            n_yaws = len(coarse_yaws)
         if not peaks:
             return None
-        best = max(peaks, key=lambda p: p[0])
-        runner = best[3]
-        for sc, yaw, at, _ in peaks:
-            far = float(np.linalg.norm(at - best[2])) * c.m_per_px > c.exclusion_m
-            if far or abs(_wrap_deg(yaw - best[1])) > c.distinct_steps * c.step_deg:
-                runner = max(runner, sc)
-        scale = self._scale_check(spec, strip, px_new, best[0], best[1])
-        en = spec.raster.px_to_en(best[2] - spec.pad)[0]
-        ratio = best[0] / runner if runner > 0 else math.inf  # of the search's own peaks: what was calibrated
+        best = max(peaks, key=lambda p: p.peak)
+        runner = best.second
+        for p in peaks:
+            far = float(np.linalg.norm(p.at - best.at)) * c.m_per_px > c.exclusion_m
+            if far or abs(_wrap_deg(p.yaw - best.yaw)) > c.distinct_steps * c.step_deg:
+                runner = max(runner, p.peak)
+        box = None if search is Search.EXACT else self._box_at(screen, strip, best.yaw, best.at, px_new)
+        scale = self._scale_check(screen, strip, px_new, best.peak, best.yaw, box)
+        en = screen.raster.px_to_en(best.at - screen.pad)[0]
+        ratio = best.peak / runner if runner > 0 else math.inf  # of the search's own peaks: what was calibrated
+        need = c.min_ratio if search is Search.EXACT else c.coarse_min_ratio
         sigma = c.sigma_px * c.m_per_px
         return StripMatch(
             strip.t_ns,
             strip.p_odom,
             en,
             sigma**2 * np.eye(2),
-            math.radians(best[1]),
-            best[0],
+            math.radians(best.yaw),
+            best.peak,
             runner,
-            bool(ratio >= c.min_ratio and best[0] > 0),
-            len(peaks),
+            bool(ratio >= need and best.peak > 0),
+            n_yaws,
             rng >= 180.0,
             strip.track_m,
             time.thread_time() - c0,
             scale=scale,
+            search=search,
         )
 
-    def _place(self, spec: Any, strip: Strip, px_new: F64, yaw: float, scale: float) -> tuple[float, F64, Any, Any]:
-        """The best placement of the strip turned by ``yaw`` and scaled by ``scale``: its peak, the newest
-        keyframe's padded map pixel there, the correlation surface and the peak's cell."""
+    def _exact(self, screen: Any, strip: Strip, px_new: F64, yaws: F64) -> list[_Peak]:
+        """Every yaw at every placement: per yaw its peak and the best of its surface away from the peak."""
+        c = self.conf
+        out = []
+        for yaw in yaws:
+            peak, at, ncc, (ix, iy) = self._place(screen, strip, px_new, float(yaw), 1.0)
+            out.append(_Peak(peak, float(yaw), at, _second_peak(ncc, ix, iy, c.exclusion_m / c.m_per_px)))
+        return out
+
+    def _coarse_to_fine(self, screen: Any, strip: Strip, px_new: F64, coarse_yaws: F64, centre: float,
+                        rng: float) -> list[_Peak]:
+        """The coarse stage's ``coarse_candidates`` best distinct hypotheses, each refined at ``m_per_px`` over
+        the yaws within one coarse step of its own (inside the range searched) and the placements within 1.5
+        coarse pixels of its place. The strip is turned onto one square canvas (its diagonal) at every yaw, so
+        that a candidate's yaws share one map block and every candidate's boxes one FFT size."""
+        from runtime.vpr.verify import orientation_field
+
+        c = self.conf
+        side = int(math.ceil(math.hypot(*strip.valid.shape))) + 2
+        turned: dict[float, tuple[F32, Mask, F64]] = {}
+        view_cache: dict[Any, Any] = {}
+        half = int(round(c.coarse_step_deg / c.step_deg))
+        out = []
+        for _, yaw_c, centre_en in self._coarse_candidates(strip, coarse_yaws):
+            yaws = [round((yaw_c + k * c.step_deg) % 360.0, 6) for k in range(-half, half + 1)]
+            yaws = [y for y in yaws if rng >= 180.0 or abs(_wrap_deg(y - centre)) <= rng + 1e-9]
+            for y in yaws:
+                if y not in turned:
+                    img, val, M = _rotated(strip.image, strip.valid, y, canvas=side)
+                    f, m = orientation_field(img, val, c.blur_px)
+                    turned[y] = (f, m, M)
+            if not yaws:
+                continue
+            at_c = screen.raster.en_to_px(centre_en)[0] + screen.pad - (side - 1) / 2.0
+            got = list(screen.ncc_blocks([turned[y][:2] for y in yaws], self._box(at_c, screen), yaws, view_cache))
+            if not got:
+                continue
+            blk, res = got[0]
+            for y, ncc in zip(yaws, res, strict=True):
+                if not ncc.size:
+                    continue
+                iy, ix = np.unravel_index(int(np.argmax(ncc)), ncc.shape)
+                M = turned[y][2]
+                at = M[:, :2] @ px_new + M[:, 2] + np.array([blk.x0 + ix, blk.y0 + iy], float)
+                out.append(_Peak(float(ncc[iy, ix]), y, at))
+        return out
+
+    def _coarse_candidates(self, strip: Strip, yaws: F64) -> list[tuple[float, float, F64]]:
+        """(correlation, yaw, map position of the strip's centre) of the coarse stage's best distinct hypotheses:
+        per yaw the local maxima of the correlation surface at ``coarse_m_per_px``, then the best first, dropping
+        any within ``exclusion_m`` and one coarse step of a better one."""
+        from runtime.vpr.verify import orientation_field
+
+        c = self.conf
+        small = _downsampled(strip, self._coarse_k)
+        screen = self._screen(small.m_per_px, self._pad(small.valid.shape, whole_view=True), whole=False)
+        H, W = screen.raster.shape
+        r = max(1, int(math.ceil(c.exclusion_m / small.m_per_px)))
+        found: list[tuple[float, float, F64]] = []  # (peak, yaw, centre's map position)
+        for yaw in yaws:
+            img, val, _ = _rotated(small.image, small.valid, float(yaw))
+            f, m = orientation_field(img, val, c.blur_px)
+            ncc = screen.ncc(f, m)
+            half = np.array([(val.shape[1] - 1) / 2.0, (val.shape[0] - 1) / 2.0])
+            _off_map_centres(ncc, half, screen.pad, (H, W))
+            for iy, ix in _local_maxima(ncc, r, c.coarse_candidates):
+                cen = screen.raster.px_to_en(np.array([ix, iy], float) + half - screen.pad)[0]
+                found.append((float(ncc[iy, ix]), float(yaw), cen))
+        found.sort(key=lambda h: -h[0])
+        kept: list[tuple[float, float, F64]] = []
+        at = np.zeros((c.coarse_candidates, 2))
+        yaw_kept = np.zeros(c.coarse_candidates)
+        for hyp in found:
+            n = len(kept)
+            near = np.hypot(*(at[:n] - hyp[2]).T) <= c.exclusion_m
+            close = np.abs((yaw_kept[:n] - hyp[1] + 180.0) % 360.0 - 180.0) <= 1.5 * c.coarse_step_deg
+            if not np.any(near & close):
+                at[n], yaw_kept[n] = hyp[2], hyp[1]
+                kept.append(hyp)
+                if len(kept) == c.coarse_candidates:
+                    break
+        return kept
+
+    def _box(self, at: F64, screen: Any) -> tuple[int, int, int, int]:
+        """Placements within 1.5 coarse pixels (and a fine pixel of rounding) of ``at``."""
+        r = int(math.ceil(1.5 * self._coarse_k)) + 1
+        x, y = int(round(float(at[0]))), int(round(float(at[1])))
+        return (x - r, y - r, x + r + 1, y + r + 1)
+
+    def _box_at(self, screen: Any, strip: Strip, yaw: float, at_new: F64, px_new: F64) -> tuple[int, int, int, int]:
+        """The refinement box around the placement that puts the newest keyframe on ``at_new`` at ``yaw``."""
+        M, _ = _turn(strip.valid.shape, yaw)
+        return self._box(np.asarray(at_new, float) - (M[:, :2] @ px_new + M[:, 2]), screen)
+
+    def _place(self, screen: Any, strip: Strip, px_new: F64, yaw: float, scale: float,
+               box: tuple[int, int, int, int] | None = None) -> tuple[float, F64, Any, Any]:
+        """The best placement (within ``box``, default every one) of the strip turned by ``yaw`` and scaled by
+        ``scale``: its peak, the newest keyframe's padded map pixel there, the correlation surface and the
+        peak's cell in it."""
         from runtime.vpr.verify import orientation_field
 
         img, val, M = _rotated(strip.image, strip.valid, yaw, scale)
         f, m = orientation_field(img, val, self.conf.blur_px)
-        ncc = spec.ncc(f, m)
+        if box is None:
+            ncc, x0, y0 = screen.ncc(f, m), 0, 0
+        else:
+            got = list(screen.ncc_blocks([(f, m)], box))
+            if not got or not got[0][1][0].size:
+                return -1.0, np.zeros(2), np.full((1, 1), -1.0, np.float32), (0, 0)
+            blk, (ncc,) = got[0]
+            x0, y0 = blk.x0, blk.y0
         iy, ix = np.unravel_index(int(np.argmax(ncc)), ncc.shape)
-        at = M[:, :2] @ px_new + M[:, 2] + np.array([ix, iy], float)
+        at = M[:, :2] @ px_new + M[:, 2] + np.array([x0 + ix, y0 + iy], float)
         return float(ncc[iy, ix]), at, ncc, (int(ix), int(iy))
 
-    def _scale_check(self, spec: Any, strip: Strip, px_new: F64, peak: float, yaw: float) -> float:
+    def _scale_check(self, screen: Any, strip: Strip, px_new: F64, peak: float, yaw: float,
+                     box: tuple[int, int, int, int] | None) -> float:
         """The scale (map metres per odometry metre) among ``1 +- scale_step`` that correlates best at the best
         yaw. It checks the mosaic's layout (the VIO) against its content (the orthorectified views); the
         position stays the scale-1 one, which the VIO's measured scale supports (module docstring)."""
@@ -411,45 +572,136 @@ class StripMatcher:
         best = (peak, 1.0)
         if c.scale_step > 0:
             for s in (1.0 - c.scale_step, 1.0 + c.scale_step):
-                p = self._place(spec, strip, px_new, yaw, s)[0]
+                p = self._place(screen, strip, px_new, yaw, s, box)[0]
                 if p > best[0]:
                     best = (p, s)
         return best[1]
 
-    def _spectrum(self, strip: Strip) -> Any:
-        """The map's block screen (:class:`runtime.vpr.screen.MapScreen`) at ``m_per_px``, padded by half the
-        strip's diagonal (a turned strip fits in its diagonal; placements read are those with the strip's centre
-        on the map, half of it off at most), in steps of 32 px so that a flight needs one or two; None (and
-        :attr:`refused` set) when the largest the window can need exceeds ``max_map_mpx``."""
+    def _pad(self, shape: tuple[int, int], whole_view: bool = False) -> int:
+        """Padding of the map for a strip of ``shape``: half its diagonal (a turned strip fits in its diagonal;
+        placements read are those with the strip's centre on the map, half of it off at most), or all of it
+        (``whole_view``: blocks overlap by the padding, which must hold the turned strip), in steps of 32 px so
+        that a flight needs one or two."""
+        reach = math.hypot(*shape) * (1.0 if whole_view else 0.5)
+        return int(32 * math.ceil((reach + 2) / 32))
+
+    def _search_for(self, strip: Strip) -> Search | None:
+        """The search this map gets: exact when the largest padded map the window can need is within
+        ``max_map_mpx``, coarse to fine within ``max_coarse_mpx`` at ``coarse_m_per_px``; None (and
+        :attr:`refused` set) beyond."""
+        if self.refused is not None or self.search is not None:
+            return self.search
+        c = self.conf
+        e0, n0, e1, n1 = self.pack.bounds
+        m_c = c.m_per_px * self._coarse_k
+
+        def mpx(m: float, sides: float) -> float:  # padded by half the strip's worst diagonal ``sides`` times
+            worst = math.sqrt(2.0) * (c.window_m + strip.view_px * c.m_per_px) / m
+            return ((e1 - e0) / m + sides * worst) * ((n1 - n0) / m + sides * worst) / 1e6
+
+        if mpx(c.m_per_px, 1.0) <= c.max_map_mpx:
+            self.search = Search.EXACT
+        elif mpx(m_c, 2.0) <= c.max_coarse_mpx:
+            self.search = Search.COARSE_TO_FINE
+            log.info("strip matching coarse to fine: the map at %s m/px is %.1f Mpx, over pipeline.strip."
+                     "max_map_mpx %s", c.m_per_px, mpx(c.m_per_px, 1.0), c.max_map_mpx)
+        else:
+            self.refused = (
+                f"the map at {m_c} m/px padded for the strip is up to {mpx(m_c, 2.0):.1f} Mpx, over "
+                f"pipeline.strip.max_coarse_mpx {c.max_coarse_mpx}"
+            )
+            log.warning("strip matching off: %s", self.refused)
+        return self.search
+
+    def _screen(self, m_per_px: float, pad: int, whole: bool) -> Any:
+        """The map's block screen (:class:`runtime.vpr.screen.MapScreen`) at ``m_per_px`` padded by ``pad``:
+        one block of the whole padded map (``whole``: the exact search reads the whole surface at once), else
+        1024 px blocks in a cache of ``screen_cache_mb``; two paddings kept per resolution."""
         from runtime.vpr.overview import overview_image
         from runtime.vpr.screen import MapRaster, MapScreen
         from runtime.vpr.verify import orientation_field
 
-        if self.refused is not None:
-            return None
-        c = self.conf
-        e0, n0, e1, n1 = self.pack.bounds
-        w_px, h_px = (e1 - e0) / c.m_per_px, (n1 - n0) / c.m_per_px
-        worst = math.sqrt(2.0) * (c.window_m / c.m_per_px + strip.view_px)
-        if (w_px + worst) * (h_px + worst) / 1e6 > c.max_map_mpx:
-            self.refused = (
-                f"the map at {c.m_per_px} m/px padded for the strip is up to "
-                f"{(w_px + worst) * (h_px + worst) / 1e6:.1f} Mpx, over pipeline.strip.max_map_mpx "
-                f"{c.max_map_mpx}"
-            )
-            log.warning("strip matching off: %s", self.refused)
-            return None
-        pad = 32 * math.ceil((0.5 * math.hypot(*strip.valid.shape) + 2) / 32)
-        if pad not in self._specs:
-            if self._raster is None:
-                self._raster = MapRaster(overview_image(self.pack, c.m_per_px), c.m_per_px)
-            while len(self._specs) >= 2:
-                self._specs.pop(next(iter(self._specs)))
-            # one block of the whole padded map: the matcher searches the whole surface (max_map_mpx bounds it)
-            side = int(max(self._raster.shape)) + 2 * pad + 2 * int(worst) + 64
-            self._specs[pad] = MapScreen(self._raster, c.blur_px, pad, orientation_field, block_px=side,
-                                         cache_mb=float("inf"))
-        return self._specs[pad]
+        key = (float(m_per_px), int(pad))
+        if key not in self._screens:
+            if m_per_px not in self._rasters:
+                self._rasters[m_per_px] = MapRaster(overview_image(self.pack, m_per_px), m_per_px)
+            raster = self._rasters[m_per_px]
+            same = [k for k in self._screens if k[0] == key[0]]
+            while len(same) >= 2:
+                self._screens.pop(same.pop(0))
+            if whole:
+                worst = math.sqrt(2.0) * (self.conf.window_m / m_per_px) + 4 * pad
+                side = int(max(raster.shape)) + 2 * pad + int(worst) + 64
+                self._screens[key] = MapScreen(raster, self.conf.blur_px, pad, orientation_field, block_px=side,
+                                               cache_mb=float("inf"))
+            else:
+                self._screens[key] = MapScreen(raster, self.conf.blur_px, pad, orientation_field,
+                                               block_px=max(1024, 4 * pad), cache_mb=self.conf.screen_cache_mb)
+        return self._screens[key]
+
+
+def _yaw_grid(centre: float, rng: float, step: float) -> F64:
+    """The yaws (degrees) ``centre +- rng`` at ``step``; every ``step`` from 0 when ``rng`` is 180."""
+    if rng >= 180.0:
+        return np.arange(0.0, 360.0, step)
+    n = int(math.floor(rng / step + 1e-9))
+    return np.asarray(centre + step * np.arange(-n, n + 1), float)
+
+
+def _downsampled(strip: Strip, k: int) -> Strip:
+    """The strip at ``k`` times its pixel size (area average; a coarse pixel is valid when all of it is), its
+    outer north-west corner kept."""
+    if k <= 1:
+        return strip
+    h, w = strip.valid.shape
+    H, W = -(-h // k), -(-w // k)
+    img = np.zeros((H * k, W * k, 3), np.uint8)
+    val = np.zeros((H * k, W * k), np.float32)
+    img[:h, :w], val[:h, :w] = strip.image, strip.valid
+    small = np.asarray(cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA), np.uint8)
+    ok = cv2.resize(val, (W, H), interpolation=cv2.INTER_AREA) > 0.999
+    return replace(strip, image=small, valid=ok, m_per_px=strip.m_per_px * k,
+                   view_px=max(1, strip.view_px // k))
+
+
+def _off_map_centres(ncc: NDArray[Any], half: F64, pad: int, hw: tuple[int, int]) -> None:
+    """Set to -1 the placements (padded top-left) that put the strip's centre off the map: a strip mostly off
+    the map is scored on a sliver, which a small overlap can fit by chance."""
+    H, W = hw
+    x_lo, y_lo = int(math.ceil(pad - half[0])), int(math.ceil(pad - half[1]))
+    x_hi, y_hi = int(math.floor(pad + W - 1 - half[0])), int(math.floor(pad + H - 1 - half[1]))
+    ncc[:, : max(0, x_lo)] = -1.0
+    ncc[: max(0, y_lo)] = -1.0
+    ncc[:, max(0, x_hi + 1):] = -1.0
+    ncc[max(0, y_hi + 1):] = -1.0
+
+
+def _local_maxima(ncc: NDArray[Any], radius: int, n: int) -> list[tuple[int, int]]:
+    """(row, col) of the best pixel of each of the ``n`` best cells of side ``radius``: the surface's ``n``
+    best peaks at least a cell apart (a peak on a cell's edge may also give its neighbour's best, which the
+    caller's suppression over places and yaws removes)."""
+    surf = np.asarray(ncc, np.float32)
+    h, w = surf.shape
+    r = max(1, int(radius))
+    H, W = -(-h // r), -(-w // r)
+    cells = np.full((H * r, W * r), -1.0, np.float32)
+    cells[:h, :w] = surf
+    rows = cells.reshape(H, r, W * r)
+    best = rows[:, 0].copy()
+    for i in range(1, r):  # the rows of a cell first (contiguous), then its columns: numpy is slow on small axes
+        np.maximum(best, rows[:, i], out=best)
+    flat = best.reshape(H * W, r).max(axis=1)
+    k = min(n, int((flat > -1.0).sum()))
+    if k <= 0:
+        return []
+    top = np.argpartition(-flat, k - 1)[:k]
+    top = top[np.argsort(-flat[top])]
+    out = []
+    for c in top:
+        y0, x0 = (int(c) // W) * r, (int(c) % W) * r
+        dy, dx = np.unravel_index(int(np.argmax(cells[y0: y0 + r, x0: x0 + r])), (r, r))
+        out.append((y0 + int(dy), x0 + int(dx)))
+    return out
 
 
 class StripTracker:
@@ -501,6 +753,15 @@ class StripTracker:
             m = self.matcher.match(strip, math.degrees(aligned_yaw_map_odom), self.conf.aligned_range_deg)
         return None if m is None else replace(m, travel_m=self._travel)
 
+    @property
+    def search(self) -> str | None:
+        """How the map is searched (:class:`Search`'s value), ``"off: "`` and why, or None before the first
+        match."""
+        m = self.matcher
+        if m.refused is not None:
+            return f"off: {m.refused}"
+        return None if m.search is None else m.search.value
+
     def on_odometry_reset(self, epoch: int) -> None:
         """The VIO restarted in a new frame: the views placed in the old one no longer fit."""
         self.epoch = epoch
@@ -533,20 +794,30 @@ class StripTracker:
         )
 
 
-def _rotated(image: U8, valid: Mask, yaw_deg: float, scale: float = 1.0) -> tuple[U8, Mask, F64]:
-    """The odometry-frame mosaic turned into the map frame by ``yaw_deg`` (counter-clockwise: north-up images
-    turn as the ENU plane does) and scaled by ``scale``, on a canvas holding all of it; and the 2x3 pixel map
-    of that turn."""
-    h, w = valid.shape
+def _turn(shape: tuple[int, int], yaw_deg: float, scale: float = 1.0, canvas: int | None = None
+          ) -> tuple[F64, tuple[int, int]]:
+    """The 2x3 pixel map that turns an image of ``shape`` by ``yaw_deg`` (counter-clockwise: north-up images
+    turn as the ENU plane does) and scales it by ``scale`` about its centre, onto a canvas that holds all of it
+    (or a square one of side ``canvas``) with the image's centre at the canvas's; and the canvas (width,
+    height)."""
+    h, w = shape
     c = ((w - 1) / 2.0, (h - 1) / 2.0)
     M = cv2.getRotationMatrix2D(c, yaw_deg, scale)
     cs, sn = abs(M[0, 0]), abs(M[0, 1])
-    nw, nh = int(h * sn + w * cs) + 2, int(h * cs + w * sn) + 2
+    nw, nh = (canvas, canvas) if canvas else (int(h * sn + w * cs) + 2, int(h * cs + w * sn) + 2)
     M[0, 2] += (nw - 1) / 2.0 - c[0]
     M[1, 2] += (nh - 1) / 2.0 - c[1]
+    return np.asarray(M, float), (nw, nh)
+
+
+def _rotated(image: U8, valid: Mask, yaw_deg: float, scale: float = 1.0, canvas: int | None = None
+             ) -> tuple[U8, Mask, F64]:
+    """The odometry-frame mosaic turned into the map frame by ``yaw_deg`` and scaled by ``scale`` (:func:`_turn`),
+    and the 2x3 pixel map of that turn."""
+    M, (nw, nh) = _turn(valid.shape, yaw_deg, scale, canvas)
     img = np.asarray(cv2.warpAffine(image, M, (nw, nh), flags=cv2.INTER_LINEAR), np.uint8)
     val = cv2.warpAffine(np.asarray(valid, np.uint8), M, (nw, nh), flags=cv2.INTER_NEAREST) > 0
-    return img, val, np.asarray(M, float)
+    return img, val, M
 
 
 def _second_peak(ncc: NDArray[Any], ix: int, iy: int, radius_px: float) -> float:
@@ -564,6 +835,7 @@ def _wrap_deg(a: float) -> float:
 __all__ = [
     "AGREE_CHI2",
     "LocalMosaic",
+    "Search",
     "Strip",
     "StripConf",
     "StripCounts",

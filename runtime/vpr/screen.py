@@ -212,32 +212,43 @@ class MapScreen:
                 out.append(_Block(i0 * b, j0 * b, b, b, (self.block_px, self.block_px)))
         return out
 
-    def ncc_blocks(self, fields: Sequence[tuple[F32, Mask]], box: tuple[int, int, int, int] | None = None
+    def ncc_blocks(self, fields: Sequence[tuple[F32, Mask]], box: tuple[int, int, int, int] | None = None,
+                   keys: Sequence[Any] | None = None, view_cache: dict[Any, Any] | None = None
                    ) -> Iterator[tuple[_Block, list[F32]]]:
         """Per block meeting ``box`` (default: every placement), the NCC of each view field at the block's
-        placements (``ph`` x ``pw``, clipped to the map's placements); -1 where no map is seen."""
+        placements (``ph`` x ``pw``, clipped to the map's placements); -1 where no map is seen. The views'
+        spectra are kept in ``view_cache`` under ``(keys[i], FFT shape)`` when both are given (callers that
+        correlate the same views with many boxes of one size)."""
         from scipy import fft
 
         h, w = fields[0][1].shape
         ph, pw = self.placement_shape(h, w)
         x0, y0, x1, y1 = box if box is not None else (0, 0, pw, ph)
         x0, y0, x1, y1 = max(0, x0), max(0, y0), min(pw, x1), min(ph, y1)
-        views: dict[tuple[int, int], list[tuple[Any, Any, Any, float]]] = {}
+        cache: dict[Any, Any] = view_cache if view_cache is not None and keys is not None else {}
+        names = list(keys) if keys is not None else list(range(len(fields)))
         for blk in self.blocks((x0, y0, x1, y1), (h, w)):
             spec = self._spectra(blk)
-            if blk.shape not in views:
-                views[blk.shape] = [_view_spectra(vf, vm, blk.shape) for vf, vm in fields]
+            views = []
+            for name, (vf, vm) in zip(names, fields, strict=True):
+                if (name, blk.shape) not in cache:
+                    cache[(name, blk.shape)] = _view_spectra(vf, vm, blk.shape)
+                views.append(cache[(name, blk.shape)])
             vh, vw = min(blk.ph, ph - blk.y0), min(blk.pw, pw - blk.x0)
             out = []
             f0, f1, fe = spec.spectra
-            for t0, t1, tm, norm in views[blk.shape]:
+            for t0, t1, tm, norm in views:
+                if not norm > 0:  # a view without gradients correlates with nothing
+                    out.append(np.full((vh, vw), -1.0, np.float32))
+                    continue
                 num = fft.irfft2(f0 * t0 + f1 * t1, s=blk.shape)[:vh, :vw]
                 energy = fft.irfft2(fe * tm, s=blk.shape)[:vh, :vw]
                 # below the FFT's rounding of the block's largest energy the map under the view is flat or absent
-                seen = energy > 1e-5 * max(spec.scale, 1e-12)
-                res = np.full((vh, vw), -1.0, np.float32)
-                res[seen] = num[seen] / np.sqrt(energy[seen] * norm)
-                out.append(np.clip(res, -1.0, 1.0))
+                floor = 1e-5 * max(spec.scale, 1e-12)
+                res = np.asarray(num / np.sqrt(np.maximum(energy, floor) * norm), np.float32)
+                np.clip(res, -1.0, 1.0, out=res)
+                res[energy <= floor] = -1.0
+                out.append(res)
             yield blk, out
 
     def cell_scores(self, fields: Sequence[tuple[F32, Mask]], lo: I64, hi: I64) -> F64:
