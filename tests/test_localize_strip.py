@@ -123,6 +123,30 @@ def test_the_coarse_to_fine_search_finds_what_the_exact_search_finds(
     assert m.peak == pytest.approx(exact.peak, abs=0.05)
 
 
+def test_the_coarse_to_fine_search_in_many_blocks_and_yaw_groups_is_the_one_block_search(
+    packs: dict, raster_2020: tuple, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Blocks far smaller than the map, one yaw per group, a cache that holds one block: the same hypotheses
+    as one block holding the whole map (the order of blocks and yaws changes nothing but the cost)."""
+    import runtime.localize.strip as strip_mod
+
+    strip = _strip(raster_2020, _track(packs["true"]), 212.0).render()
+    assert strip is not None
+    one = StripMatcher(packs["true"], COARSE).match(strip, 212.0, 16.0)  # 5 coarse yaws: a short test
+    monkeypatch.setattr(strip_mod, "_COARSE_VIEWS_MB", 1e-6)
+    small = replace(COARSE, screen_block_px=64, screen_cache_mb=1e-3)
+    matcher = StripMatcher(packs["true"], small)
+    many = matcher.match(strip, 212.0, 16.0)
+    assert one is not None and many is not None
+    coarse = matcher._screens[max(matcher._screens)]  # the coarse stage's screen (the larger pixel)
+    ph, pw = coarse.placement_shape(1, 1)
+    assert len(coarse.blocks((0, 0, pw, ph), (1, 1))) > 4  # many blocks
+    assert coarse.blocks_made >= 5 * 4  # each made again for each of the 5 coarse yaws
+    assert many.yaw_map_odom == pytest.approx(one.yaw_map_odom)
+    assert np.allclose(many.en_map, one.en_map) and many.peak == pytest.approx(one.peak, abs=1e-4)
+    assert many.runner_up == pytest.approx(one.runner_up, abs=1e-4)
+
+
 def test_the_coarse_to_fine_search_over_a_map_of_somewhere_else_is_not_accepted(
     packs: dict, raster_2020: tuple
 ) -> None:

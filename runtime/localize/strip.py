@@ -98,6 +98,7 @@ class StripConf:
     coarse_min_ratio: float = 1.6  # min_ratio of a coarse-to-fine search (its rivals are the refined ones)
     max_coarse_mpx: float = 64.0  # the coarse stage's limit (padded megapixels at coarse_m_per_px); above: off
     screen_cache_mb: float = 256.0  # block spectra kept per resolution (maps over max_map_mpx)
+    screen_block_px: int = 1024  # FFT size of a block of the coarse-to-fine search (at least twice the padding)
 
 
 def check_conf(conf: StripConf, where: str = "pipeline.strip") -> None:
@@ -127,6 +128,8 @@ def check_conf(conf: StripConf, where: str = "pipeline.strip") -> None:
         raise ConfigError(f"{where}.scale_step", f"must be in [0, 0.5), got {conf.scale_step}")
     if conf.max_keyframes < 2:
         raise ConfigError(f"{where}.max_keyframes", f"too small: {conf.max_keyframes} (at least 2)")
+    if conf.screen_block_px < 64:
+        raise ConfigError(f"{where}.screen_block_px", f"too small: {conf.screen_block_px} (at least 64)")
     if conf.coarse_candidates < 2:
         raise ConfigError(f"{where}.coarse_candidates", f"too small: {conf.coarse_candidates} (at least 2)")
 
@@ -269,6 +272,8 @@ def _rot2(yaw: float) -> F64:
 
 # a registration within this chi-square (2 dof, 99 %) of an accepted strip match agrees with it
 AGREE_CHI2 = 9.21
+# the coarse stage's views' spectra held at once (a group of yaws): 12.6 MB per yaw at 1024 px blocks
+_COARSE_VIEWS_MB = 128.0
 
 
 @dataclass
@@ -413,7 +418,9 @@ class StripMatcher:
             peaks = self._exact(screen, strip, px_new, _yaw_grid(centre, rng, c.step_deg))
             n_yaws = len(peaks)
         else:
-            screen = self._screen(c.m_per_px, self._pad(strip.valid.shape), whole=False)
+            pad = self._pad(strip.valid.shape)
+            # a refinement box is one block: the turned strip (its diagonal, twice the padding) and the box
+            screen = self._screen(c.m_per_px, pad, whole=False, min_block_px=4 * pad)
             coarse_yaws = _yaw_grid(centre, rng, c.coarse_step_deg)
             peaks = self._coarse_to_fine(screen, strip, px_new, coarse_yaws, centre, rng)
             n_yaws = len(coarse_yaws)
@@ -499,24 +506,8 @@ class StripMatcher:
         """(correlation, yaw, map position of the strip's centre) of the coarse stage's best distinct hypotheses:
         per yaw the local maxima of the correlation surface at ``coarse_m_per_px``, then the best first, dropping
         any within ``exclusion_m`` and one coarse step of a better one."""
-        from runtime.vpr.verify import orientation_field
-
         c = self.conf
-        small = _downsampled(strip, self._coarse_k)
-        screen = self._screen(small.m_per_px, self._pad(small.valid.shape, whole_view=True), whole=False)
-        H, W = screen.raster.shape
-        r = max(1, int(math.ceil(c.exclusion_m / small.m_per_px)))
-        found: list[tuple[float, float, F64]] = []  # (peak, yaw, centre's map position)
-        for yaw in yaws:
-            img, val, _ = _rotated(small.image, small.valid, float(yaw))
-            f, m = orientation_field(img, val, c.blur_px)
-            ncc = screen.ncc(f, m)
-            half = np.array([(val.shape[1] - 1) / 2.0, (val.shape[0] - 1) / 2.0])
-            _off_map_centres(ncc, half, screen.pad, (H, W))
-            for iy, ix in _local_maxima(ncc, r, c.coarse_candidates):
-                cen = screen.raster.px_to_en(np.array([ix, iy], float) + half - screen.pad)[0]
-                found.append((float(ncc[iy, ix]), float(yaw), cen))
-        found.sort(key=lambda h: -h[0])
+        found = sorted(self._coarse_peaks(strip, yaws), key=lambda h: -h[0])
         kept: list[tuple[float, float, F64]] = []
         at = np.zeros((c.coarse_candidates, 2))
         yaw_kept = np.zeros(c.coarse_candidates)
@@ -530,6 +521,39 @@ class StripMatcher:
                 if len(kept) == c.coarse_candidates:
                     break
         return kept
+
+    def _coarse_peaks(self, strip: Strip, yaws: F64) -> list[tuple[float, float, F64]]:
+        """Per yaw the ``coarse_candidates`` best local maxima of the coarse correlation surface, as (correlation,
+        yaw, map position of the strip's centre). The yaws go in groups, each over the map block by block
+        (:meth:`MapScreen.ncc_blocks`), so that a block's spectra are made once per group even when the map's
+        blocks outgrow the cache, and the views' spectra of a group stay within ``_COARSE_VIEWS_MB``."""
+        from runtime.vpr.verify import orientation_field
+
+        c = self.conf
+        small = _downsampled(strip, self._coarse_k)
+        side = int(math.ceil(math.hypot(*small.valid.shape))) + 2  # one square canvas for every yaw
+        # blocks overlap by the padding, which must hold the turned strip; steps of 32 px (one or two per flight)
+        screen = self._screen(small.m_per_px, 32 * math.ceil(side / 32), whole=False)
+        r = max(1, int(math.ceil(c.exclusion_m / small.m_per_px)))
+        half = np.full(2, (side - 1) / 2.0)
+        per_view = 3 * screen.block_px * (screen.block_px // 2 + 1) * 8  # a view's three spectra at a block
+        group = max(1, int(_COARSE_VIEWS_MB * 1e6 // per_view))
+        found: list[tuple[float, float, F64]] = []
+        for g0 in range(0, len(yaws), group):
+            fields = []
+            for yaw in yaws[g0: g0 + group]:
+                img, val, _ = _rotated(small.image, small.valid, float(yaw), canvas=side)
+                fields.append(orientation_field(img, val, c.blur_px))
+            best: list[list[tuple[float, float, F64]]] = [[] for _ in fields]
+            for blk, res in screen.ncc_blocks(fields):
+                for i, ncc in enumerate(res):
+                    _off_map_centres(ncc, half, screen.pad, screen.raster.shape, (blk.x0, blk.y0))
+                    for iy, ix in _local_maxima(ncc, r, c.coarse_candidates):
+                        xy = np.array([blk.x0 + ix, blk.y0 + iy], float) + half - screen.pad
+                        best[i].append((float(ncc[iy, ix]), float(yaws[g0 + i]), screen.raster.px_to_en(xy)[0]))
+            for peaks in best:  # the yaw's best over all blocks
+                found += sorted(peaks, key=lambda h: -h[0])[: c.coarse_candidates]
+        return found
 
     def _box(self, at: F64, screen: Any) -> tuple[int, int, int, int]:
         """Placements within 1.5 coarse pixels (and a fine pixel of rounding) of ``at``."""
@@ -577,13 +601,11 @@ class StripMatcher:
                     best = (p, s)
         return best[1]
 
-    def _pad(self, shape: tuple[int, int], whole_view: bool = False) -> int:
+    def _pad(self, shape: tuple[int, int]) -> int:
         """Padding of the map for a strip of ``shape``: half its diagonal (a turned strip fits in its diagonal;
-        placements read are those with the strip's centre on the map, half of it off at most), or all of it
-        (``whole_view``: blocks overlap by the padding, which must hold the turned strip), in steps of 32 px so
-        that a flight needs one or two."""
-        reach = math.hypot(*shape) * (1.0 if whole_view else 0.5)
-        return int(32 * math.ceil((reach + 2) / 32))
+        placements read are those with the strip's centre on the map, half of it off at most), in steps of
+        32 px so that a flight needs one or two."""
+        return int(32 * math.ceil((0.5 * math.hypot(*shape) + 2) / 32))
 
     def _search_for(self, strip: Strip) -> Search | None:
         """The search this map gets: exact when the largest padded map the window can need is within
@@ -613,10 +635,10 @@ class StripMatcher:
             log.warning("strip matching off: %s", self.refused)
         return self.search
 
-    def _screen(self, m_per_px: float, pad: int, whole: bool) -> Any:
+    def _screen(self, m_per_px: float, pad: int, whole: bool, min_block_px: int = 0) -> Any:
         """The map's block screen (:class:`runtime.vpr.screen.MapScreen`) at ``m_per_px`` padded by ``pad``:
         one block of the whole padded map (``whole``: the exact search reads the whole surface at once), else
-        1024 px blocks in a cache of ``screen_cache_mb``; two paddings kept per resolution."""
+        blocks of ``screen_block_px`` in a cache of ``screen_cache_mb``; two paddings kept per resolution."""
         from runtime.vpr.overview import overview_image
         from runtime.vpr.screen import MapRaster, MapScreen
         from runtime.vpr.verify import orientation_field
@@ -636,7 +658,8 @@ class StripMatcher:
                                                cache_mb=float("inf"))
             else:
                 self._screens[key] = MapScreen(raster, self.conf.blur_px, pad, orientation_field,
-                                               block_px=max(1024, 4 * pad), cache_mb=self.conf.screen_cache_mb)
+                                               block_px=max(self.conf.screen_block_px, min_block_px),
+                                               cache_mb=self.conf.screen_cache_mb)
         return self._screens[key]
 
 
@@ -664,12 +687,15 @@ def _downsampled(strip: Strip, k: int) -> Strip:
                    view_px=max(1, strip.view_px // k))
 
 
-def _off_map_centres(ncc: NDArray[Any], half: F64, pad: int, hw: tuple[int, int]) -> None:
-    """Set to -1 the placements (padded top-left) that put the strip's centre off the map: a strip mostly off
-    the map is scored on a sliver, which a small overlap can fit by chance."""
+def _off_map_centres(ncc: NDArray[Any], half: F64, pad: int, hw: tuple[int, int],
+                     origin: tuple[int, int] = (0, 0)) -> None:
+    """Set to -1 the placements (padded top-left; ``ncc[0, 0]`` is placement ``origin``) that put the strip's
+    centre off the map: a strip mostly off the map is scored on a sliver, which a small overlap can fit by
+    chance."""
     H, W = hw
-    x_lo, y_lo = int(math.ceil(pad - half[0])), int(math.ceil(pad - half[1]))
-    x_hi, y_hi = int(math.floor(pad + W - 1 - half[0])), int(math.floor(pad + H - 1 - half[1]))
+    x0, y0 = origin
+    x_lo, y_lo = int(math.ceil(pad - half[0])) - x0, int(math.ceil(pad - half[1])) - y0
+    x_hi, y_hi = int(math.floor(pad + W - 1 - half[0])) - x0, int(math.floor(pad + H - 1 - half[1])) - y0
     ncc[:, : max(0, x_lo)] = -1.0
     ncc[: max(0, y_lo)] = -1.0
     ncc[:, max(0, x_hi + 1):] = -1.0
