@@ -155,6 +155,13 @@ class Strip:
         return np.array([(p[0] - self.nw_odom[0]) / m - 0.5, (self.nw_odom[1] - p[1]) / m - 0.5])
 
 
+class Search(Enum):
+    """How a strip is searched over the map (``strips.csv`` ``search``)."""
+
+    EXACT = "exact"  # every placement and yaw at m_per_px (padded maps up to max_map_mpx)
+    COARSE_TO_FINE = "coarse-to-fine"  # every placement and yaw at coarse_m_per_px, the best refined
+
+
 @dataclass(frozen=True)
 class StripMatch:
     """The best pose of a strip on the map: ``q_map = R(yaw) p_odom + t``; ``en_map`` is the newest keyframe's."""
@@ -173,7 +180,7 @@ class StripMatch:
     cpu_s: float
     travel_m: float = 0.0  # odometry track from the odometry frame's start to the newest keyframe
     scale: float = 1.0  # map metres per odometry metre that correlated best (the VIO's scale, checked)
-    search: Search | None = None  # how the map was searched (None: exact)
+    search: Search = Search.EXACT  # how the map was searched
 
     @property
     def ratio(self) -> float:
@@ -190,7 +197,7 @@ class StripMatch:
             "track_m": round(self.track_m, 1),
             "cpu_ms": round(1e3 * self.cpu_s, 1),
             "scale": self.scale,
-            "search": (self.search or Search.EXACT).value,
+            "search": self.search.value,
         }
 
 
@@ -366,13 +373,6 @@ class LocalMosaic:
         )
 
 
-class Search(Enum):
-    """How a strip is searched over the map (``strips.csv`` ``search``)."""
-
-    EXACT = "exact"  # every placement and yaw at m_per_px (padded maps up to max_map_mpx)
-    COARSE_TO_FINE = "coarse-to-fine"  # every placement and yaw at coarse_m_per_px, the best refined
-
-
 @dataclass(frozen=True)
 class _Peak:
     """One hypothesis of the search: its correlation, yaw (degrees), the newest keyframe's padded map pixel at
@@ -432,7 +432,7 @@ class StripMatcher:
             far = float(np.linalg.norm(p.at - best.at)) * c.m_per_px > c.exclusion_m
             if far or abs(_wrap_deg(p.yaw - best.yaw)) > c.distinct_steps * c.step_deg:
                 runner = max(runner, p.peak)
-        box = None if search is Search.EXACT else self._box_at(screen, strip, best.yaw, best.at, px_new)
+        box = None if search is Search.EXACT else self._box_at(strip, best.yaw, best.at, px_new)
         scale = self._scale_check(screen, strip, px_new, best.peak, best.yaw, box)
         en = screen.raster.px_to_en(best.at - screen.pad)[0]
         ratio = best.peak / runner if runner > 0 else math.inf  # of the search's own peaks: what was calibrated
@@ -489,7 +489,7 @@ class StripMatcher:
             if not yaws:
                 continue
             at_c = screen.raster.en_to_px(centre_en)[0] + screen.pad - (side - 1) / 2.0
-            got = list(screen.ncc_blocks([turned[y][:2] for y in yaws], self._box(at_c, screen), yaws, view_cache))
+            got = list(screen.ncc_blocks([turned[y][:2] for y in yaws], self._box(at_c), yaws, view_cache))
             if not got:
                 continue
             blk, res = got[0]
@@ -555,16 +555,16 @@ class StripMatcher:
                 found += sorted(peaks, key=lambda h: -h[0])[: c.coarse_candidates]
         return found
 
-    def _box(self, at: F64, screen: Any) -> tuple[int, int, int, int]:
+    def _box(self, at: F64) -> tuple[int, int, int, int]:
         """Placements within 1.5 coarse pixels (and a fine pixel of rounding) of ``at``."""
         r = int(math.ceil(1.5 * self._coarse_k)) + 1
         x, y = int(round(float(at[0]))), int(round(float(at[1])))
         return (x - r, y - r, x + r + 1, y + r + 1)
 
-    def _box_at(self, screen: Any, strip: Strip, yaw: float, at_new: F64, px_new: F64) -> tuple[int, int, int, int]:
+    def _box_at(self, strip: Strip, yaw: float, at_new: F64, px_new: F64) -> tuple[int, int, int, int]:
         """The refinement box around the placement that puts the newest keyframe on ``at_new`` at ``yaw``."""
         M, _ = _turn(strip.valid.shape, yaw)
-        return self._box(np.asarray(at_new, float) - (M[:, :2] @ px_new + M[:, 2]), screen)
+        return self._box(np.asarray(at_new, float) - (M[:, :2] @ px_new + M[:, 2]))
 
     def _place(self, screen: Any, strip: Strip, px_new: F64, yaw: float, scale: float,
                box: tuple[int, int, int, int] | None = None) -> tuple[float, F64, Any, Any]:
