@@ -138,12 +138,15 @@ class PinholeRadTan:
     def distort_normalized(self, xy: ArrayLike) -> F64:
         """Apply radial-tangential distortion to normalised image coordinates (N,2)."""
         xy = np.asarray(xy, dtype=float).reshape(-1, 2)
-        x, y = xy[:, 0], xy[:, 1]
+        return np.stack(self.distort_xy(xy[:, 0], xy[:, 1]), axis=1)
+
+    def distort_xy(self, x: F64, y: F64) -> tuple[F64, F64]:
+        """:meth:`distort_normalized` of coordinates held as two arrays of any one shape (an image grid)."""
         r2 = x * x + y * y
         radial = 1 + self.k1 * r2 + self.k2 * r2 * r2
         xd = x * radial + 2 * self.p1 * x * y + self.p2 * (r2 + 2 * x * x)
         yd = y * radial + self.p1 * (r2 + 2 * y * y) + 2 * self.p2 * x * y
-        return np.stack([xd, yd], axis=1)
+        return xd, yd
 
     def project(self, p_cam: ArrayLike) -> F64:
         """Pixel coordinates (N,2) of camera-frame points (N,3) with z > 0."""

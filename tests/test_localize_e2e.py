@@ -162,6 +162,30 @@ def test_retrievals_replay_by_id_and_by_position(world: dict[str, Path], full_ru
     assert res.exit_code == 2 and "nope.csv" in res.output
 
 
+def test_a_run_holds_its_switch_interval_and_gives_it_back(world: dict[str, Path], full_run: Path) -> None:
+    """The frame thread's latency setting (pipeline.gil_switch_ms) is in force while rows are written, and the
+    process's own is back afterwards; a value no interpreter takes is refused by name."""
+    from dataclasses import replace
+
+    from runtime.errors import ConfigError
+    from runtime.localize.conf import resolve_run_conf
+    from runtime.localize.odometry import RecordedOdometry
+    from runtime.localize.pipeline import RunInputs, run
+
+    rc = resolve_run_conf({})
+    rc = replace(rc, pipeline=replace(rc.pipeline, gil_switch_ms=2.5))
+    before = sys.getswitchinterval()
+    seen: list[float] = []
+    out = world["dir"] / "switch"
+    run(rc, RunInputs(world["pack"], world["flight"], out, retrievals=full_run / "retrievals.csv"),
+        odometry=RecordedOdometry(full_run / "odometry.npz"), sinks=[lambda row: seen.append(sys.getswitchinterval())])
+    assert seen and set(seen) == {0.0025}
+    assert sys.getswitchinterval() == before
+    assert json.loads((out / "run.json").read_text())["config"]["pipeline"]["gil_switch_ms"] == 2.5
+    with pytest.raises(ConfigError, match="pipeline.gil_switch_ms"):
+        resolve_run_conf({"pipeline": {"gil_switch_ms": 0.0}})
+
+
 def test_wrong_alignment_is_detected_and_recovered(world: dict[str, Path], full_run: Path) -> None:
     from runtime.pack import MapPack
 

@@ -69,6 +69,11 @@ class PipelineConf:
     compass_probe_after: int = 3
     compass_probe_deg: tuple[float, ...] = (20.0, 0.0, -20.0, 0.0, 40.0, 0.0, -40.0, 0.0)
     vpr_stall_s: float = 30.0  # a VPR query running longer is abandoned and the worker restarted
+    # How long the VPR thread may hold the interpreter before the frame thread gets it back (Python's switch
+    # interval, 5 ms by default). Each of a frame's many returns from OpenCV/numpy waits up to that long while
+    # the VPR thread runs Python: 1 ms took the frame latency p99 as fast as possible from 72 to 49 ms on
+    # naip2012_dusk (bench/realtime.py, 2 cores), with the VPR thread no slower. Set for the run, then restored.
+    gil_switch_ms: float = 1.0
     # once aligned, search the tiles near the fused position first (runtime.vpr.large.RegionConf: radius, weak test)
     region: RegionConf = field(default_factory=RegionConf)
     onnx_model: str | None = None  # describe keyframes with this `mapbuild export-onnx` model (onnxruntime)
@@ -160,6 +165,9 @@ def check_run_conf(conf: RunConf) -> None:
     p = conf.pipeline
     if not p.speed > 0:
         raise ConfigError("pipeline.speed", f"must be positive, got {p.speed}")
+    if not (math.isfinite(p.gil_switch_ms) and 0.05 <= p.gil_switch_ms <= 100):
+        raise ConfigError("pipeline.gil_switch_ms", f"must be between 0.05 and 100 ms, got {p.gil_switch_ms}",
+                          hint="1 ms keeps the frame thread's latency low; Python's own default is 5 ms")
     if p.top_k < 1:
         raise ConfigError("pipeline.top_k", f"must be at least 1, got {p.top_k}")
     if p.max_duration_s is not None and not p.max_duration_s > 0:

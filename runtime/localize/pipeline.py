@@ -23,6 +23,7 @@ Table II methods. The VIO+IP baseline is the only one that reads ground truth (f
 from __future__ import annotations
 
 import math
+import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -106,10 +107,13 @@ def run(conf: PipelineConf | RunConf, inputs: RunInputs, progress: Callable[[str
     # Pixels are needed by the VIO and the VPR; replaying recorded poses against recorded retrievals needs none.
     need_images = not no_vpr or not isinstance(odometry, RecordedOdometry)
     source = spec.open(decode_images=need_images)
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(rc.pipeline.gil_switch_ms / 1000.0)
     try:
         return _run(rc, inputs, spec, source, pack, say=progress or (lambda s: None), odometry=odometry,
                     sinks=sinks or (), meta=meta or {}, no_vpr=no_vpr, stop=stop)
     finally:
+        sys.setswitchinterval(switch)
         source.close()
 
 

@@ -71,12 +71,15 @@ def reference_from_tiles(images: Sequence[U8], centres_en: ArrayLike, m_per_px: 
             vv = v[: out[sl].shape[0], : out[sl].shape[1]]
             np.copyto(out[sl], im[: vv.shape[0], : vv.shape[1], :3], where=vv[..., None])
             valid[sl] |= vv
-        else:
-            M = np.array([[1.0, 0, dx], [0, 1.0, dy]])
-            wim = cv2.warpAffine(np.ascontiguousarray(im[..., :3]), M, (w, h), flags=cv2.INTER_LINEAR)
-            wv = cv2.warpAffine(v.astype(np.uint8), M, (w, h), flags=cv2.INTER_NEAREST) > 0
-            np.copyto(out, wim, where=wv[..., None])
-            valid |= wv
+        else:  # resampled into the tile's own window of the mosaic (the rest would be no-data)
+            hh, ww = im.shape[:2]
+            x0, y0 = max(0, math.floor(dx) - 1), max(0, math.floor(dy) - 1)
+            x1, y1 = min(w, math.ceil(dx) + ww + 1), min(h, math.ceil(dy) + hh + 1)
+            M = np.array([[1.0, 0, dx - x0], [0, 1.0, dy - y0]])
+            wim = cv2.warpAffine(np.ascontiguousarray(im[..., :3]), M, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR)
+            wv = cv2.warpAffine(v.astype(np.uint8), M, (x1 - x0, y1 - y0), flags=cv2.INTER_NEAREST) > 0
+            np.copyto(out[y0:y1, x0:x1], wim, where=wv[..., None])
+            valid[y0:y1, x0:x1] |= wv
     return Reference(out, valid, np.array([e0, n0]), float(m_per_px), cen[0].copy())
 
 

@@ -147,28 +147,25 @@ def _orthorectify(
         e0, n0 = float(t * axis[0]), float(t * axis[1])
     cols = (np.arange(out_w) - (out_w - 1) / 2.0) * m_per_px + e0
     rows = n0 - (np.arange(out_h) - (out_h - 1) / 2.0) * m_per_px
-    E, N = np.meshgrid(cols, rows)
-    d_world = np.stack([E.ravel(), N.ravel(), np.full(E.size, -agl_m)], axis=1)
-    d_cam = d_world @ R_world_cam  # rows: R_cam_world @ d = (R_world_cam^T d)^T = d^T R_world_cam
-    z = d_cam[:, 2]
-    front = z > 1e-6
-    xy = np.zeros((len(z), 2))
-    xy[front] = d_cam[front, :2] / z[front, None]
+    # the ray to ground point (E, N, -agl) in the camera frame, R_world_cam^T d, per output pixel; held as
+    # three (h, w) grids built from a row and a column, not as an (h w, 3) stack
+    R = R_world_cam
+    X, Y, Z = (cols[None, :] * R[0, j] + rows[:, None] * R[1, j] - agl_m * R[2, j] for j in range(3))
+    front = Z > 1e-6
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x, y = np.where(front, X / Z, 0.0), np.where(front, Y / Z, 0.0)
     # Radial distortion polynomials fold back far outside the field of view; only trust rays inside it.
     corners = camera.undistort_to_normalized(
         np.array([[0, 0], [camera.width - 1, 0], [0, camera.height - 1], [camera.width - 1, camera.height - 1]], float)
     )
     lim = np.abs(corners).max(axis=0) * 1.05
-    inside = front & (np.abs(xy[:, 0]) <= lim[0]) & (np.abs(xy[:, 1]) <= lim[1])
-    uv = np.full((len(z), 2), -1.0)
-    if inside.any():
-        pts = np.hstack([xy[inside], np.ones((int(inside.sum()), 1))])
-        uv[inside] = camera.project(pts)
-    map_x = uv[:, 0].reshape(out_h, out_w).astype(np.float32)
-    map_y = uv[:, 1].reshape(out_h, out_w).astype(np.float32)
+    inside = front & (np.abs(x) <= lim[0]) & (np.abs(y) <= lim[1])
+    xd, yd = camera.distort_xy(np.where(inside, x, 0.0), np.where(inside, y, 0.0))
+    map_x = np.where(inside, camera.fu * xd + camera.cu, -1.0).astype(np.float32)
+    map_y = np.where(inside, camera.fv * yd + camera.cv, -1.0).astype(np.float32)
     out = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
     valid = (
-        inside.reshape(out_h, out_w)
+        inside
         & (map_x >= 0)
         & (map_y >= 0)
         & (map_x <= image.shape[1] - 1)

@@ -127,11 +127,34 @@ class MapRaster:
         return s, round(s * self.scale)
 
 
-def _view_spectra(vf: F32, vm: Mask, shape: tuple[int, int]) -> tuple[Any, Any, Any, float]:
-    """A view field's conjugate spectra (two channels, mask) at a block's FFT shape, and its energy."""
-    from scipy import fft
+def _fast_len(n: int) -> int:
+    """The smallest FFT size of at least ``n`` that factors into 2, 3 and 5."""
+    return int(cv2.getOptimalDFTSize(int(n)))
 
-    t0, t1, tm = (np.conj(fft.rfft2(a, s=shape)) for a in (vf[..., 0], vf[..., 1], vm.astype(np.float32)))
+
+def _dft(a: F32, shape: tuple[int, int]) -> F32:
+    """The spectrum of ``a`` zero-padded to ``shape``, in OpenCV's packed real layout (CCS): OpenCV is loaded
+    anyway, and ``scipy.fft`` would add a quarter of a second to every short command's start."""
+    h, w = a.shape
+    buf = np.zeros(shape, np.float32)
+    buf[:h, :w] = a
+    return np.asarray(cv2.dft(buf, nonzeroRows=h), np.float32)
+
+
+def _correlation(pairs: Sequence[tuple[F32, F32]], shape: tuple[int, int], rows: int) -> F32:
+    """The circular cross-correlation ``sum_i a_i (*) b_i`` from the pairs' spectra (``b`` conjugated), its
+    first ``rows`` rows (the rest is left unset by the inverse transform)."""
+    acc: Any = None
+    for a, b in pairs:
+        prod = cv2.mulSpectrums(a, b, 0, conjB=True)
+        acc = prod if acc is None else cv2.add(acc, prod)
+    return np.asarray(cv2.dft(acc, flags=cv2.DFT_INVERSE | cv2.DFT_REAL_OUTPUT | cv2.DFT_SCALE, nonzeroRows=rows),
+                      np.float32)
+
+
+def _view_spectra(vf: F32, vm: Mask, shape: tuple[int, int]) -> tuple[Any, Any, Any, float]:
+    """A view field's spectra (two channels, mask) at a block's FFT shape, and its energy."""
+    t0, t1, tm = (_dft(np.ascontiguousarray(a, np.float32), shape) for a in (vf[..., 0], vf[..., 1], vm))
     return t0, t1, tm, float(np.sum(vf.astype(np.float64) ** 2))
 
 
@@ -154,10 +177,9 @@ class _Spectra:
     """A block's field spectra and the largest energy in it (the FFT's rounding scale)."""
 
     def __init__(self, field: F32, shape: tuple[int, int]) -> None:
-        from scipy import fft
-
         energy = np.asarray(field[..., 0] ** 2 + field[..., 1] ** 2, np.float32)
-        self.spectra = [fft.rfft2(a, s=shape) for a in (field[..., 0], field[..., 1], energy)]
+        self.spectra = [_dft(np.ascontiguousarray(a, np.float32), shape)
+                        for a in (field[..., 0], field[..., 1], energy)]
         self.scale = float(np.max(energy)) if energy.size else 0.0
         self.nbytes = sum(int(s.nbytes) for s in self.spectra)
 
@@ -194,14 +216,12 @@ class MapScreen:
         """Blocks serving the placements ``box`` = (x0, y0, x1, y1), end exclusive, of a view of ``view_hw``
         pixels: one cut to the box when it fits in ``block_px``, else the aligned blocks that meet it (for views
         of at most ``pad`` pixels a side, which the aligned layout overlaps by)."""
-        from scipy import fft
-
         x0, y0, x1, y1 = box
         vh, vw = view_hw
         if x1 <= x0 or y1 <= y0:
             return []
         if max(x1 - x0 + vw, y1 - y0 + vh) <= self.block_px:
-            shape = (fft.next_fast_len(y1 - y0 + vh - 1, real=True), fft.next_fast_len(x1 - x0 + vw - 1, real=True))
+            shape = (_fast_len(y1 - y0 + vh - 1), _fast_len(x1 - x0 + vw - 1))
             return [_Block(x0, y0, x1 - x0, y1 - y0, shape)]
         if max(vh, vw) > self.pad:
             raise ValueError(f"a view of {vw} x {vh} px is larger than the screen's padding {self.pad}")
@@ -219,8 +239,6 @@ class MapScreen:
         placements (``ph`` x ``pw``, clipped to the map's placements); -1 where no map is seen. The views'
         spectra are kept in ``view_cache`` under ``(keys[i], FFT shape)`` when both are given (callers that
         correlate the same views with many boxes of one size)."""
-        from scipy import fft
-
         h, w = fields[0][1].shape
         ph, pw = self.placement_shape(h, w)
         x0, y0, x1, y1 = box if box is not None else (0, 0, pw, ph)
@@ -241,8 +259,8 @@ class MapScreen:
                 if not norm > 0:  # a view without gradients correlates with nothing
                     out.append(np.full((vh, vw), -1.0, np.float32))
                     continue
-                num = fft.irfft2(f0 * t0 + f1 * t1, s=blk.shape)[:vh, :vw]
-                energy = fft.irfft2(fe * tm, s=blk.shape)[:vh, :vw]
+                num = _correlation(((f0, t0), (f1, t1)), blk.shape, vh)[:vh, :vw]
+                energy = _correlation(((fe, tm),), blk.shape, vh)[:vh, :vw]
                 # below the FFT's rounding of the block's largest energy the map under the view is flat or absent
                 floor = 1e-5 * max(spec.scale, 1e-12)
                 res = np.asarray(num / np.sqrt(np.maximum(energy, floor) * norm), np.float32)
