@@ -11,9 +11,10 @@ How the work is split, and why it is safe
   streams its cells through :func:`mapbuild.tiling.cut_cell`, the same function the in-process loop uses,
   so tiles are identical. Tile ids are assigned in grid order among *kept* cells, which a block cannot know
   before the earlier blocks finish, so a block writes its images into a staging Zarr array indexed by cell
-  (one chunk per cell) and its rows into a marker file. When every block is done, placement tasks copy the
-  staged chunks to their tile ids in the pack's ``tiles/images`` (one chunk per tile) and
-  ``tiles/thumbs`` (blocks aligned to its chunks), and the client commits the rows to the table.
+  (one chunk per cell) and its rows into a marker file. When every block is done, placement tasks give the
+  staged chunks their tile ids in the pack's ``tiles/images`` (one chunk per tile: the encoded chunk file is
+  hard-linked, not decoded and encoded again) and ``tiles/thumbs`` (blocks aligned to its chunks, copied),
+  and the client commits the rows to the table.
 * **Description.** Tiles are described in blocks of ``block_tiles`` ids aligned to the chunks of the
   descriptor array; each worker loads the extractor once and reads its tiles from the pack. Without PCA
   the VLAD rows go straight into ``vpr/descriptors``; with PCA they go into a staging array, the client
@@ -225,14 +226,45 @@ def tile_block(job: _TileJob, c0: int, c1: int) -> dict[str, Any]:
 
 def place_block(stage: str, arrays: str, cands: Sequence[int], j0: int) -> int:
     """Copy staged cells ``cands`` to tile ids ``j0, j0+1, ...`` of the pack's image and thumbnail arrays
-    (the block covers whole thumbnail chunks, so no other task writes them)."""
+    (the block covers whole thumbnail chunks, so no other task writes them). Images go as their encoded chunk
+    files when both arrays encode alike (one chunk per tile): nothing is decoded or encoded again."""
     s_img, s_th = _zarr_array(Path(stage), "images"), _zarr_array(Path(stage), "thumbs")
     d_img, d_th = _zarr_array(Path(arrays), fmt.TILE_IMAGES), _zarr_array(Path(arrays), fmt.TILE_THUMBS)
-    for i, c in enumerate(cands):
-        d_img[j0 + i] = s_img[int(c)]
+    if _same_encoding(s_img, d_img):
+        for i, c in enumerate(cands):
+            _link_chunk(Path(stage) / "images", s_img, int(c), Path(arrays) / fmt.TILE_IMAGES, d_img, j0 + i)
+    else:
+        for i, c in enumerate(cands):
+            d_img[j0 + i] = s_img[int(c)]
     if len(cands):
         d_th[j0 : j0 + len(cands)] = np.stack([np.asarray(s_th[int(c)]) for c in cands])
     return len(cands)
+
+
+def _same_encoding(a: Any, b: Any) -> bool:
+    """Whether a chunk file of ``a`` is one of ``b`` (same codecs, chunk shape, dtype and fill value)."""
+    ma, mb = a.metadata, b.metadata
+    return bool(getattr(ma, "zarr_format", 0) == 3 and ma.codecs == mb.codecs and a.chunks == b.chunks
+                and a.dtype == b.dtype and ma.fill_value == mb.fill_value)
+
+
+def _link_chunk(src_dir: Path, src: Any, i: int, dst_dir: Path, dst: Any, j: int) -> None:
+    """Row chunk ``i`` of ``src`` becomes row chunk ``j`` of ``dst``: a hard link on the pack's file system (a
+    copy where links are not supported). The staged chunk stays until the stage commits, so a retried task or
+    a resumed build links it again; a missing one is an all-fill chunk, which zarr does not store."""
+    rest = (0,) * (len(src.shape) - 1)
+    f = src_dir / src.metadata.encode_chunk_key((i, *rest))
+    to = dst_dir / dst.metadata.encode_chunk_key((j, *rest))
+    if not f.exists():
+        to.unlink(missing_ok=True)
+        return
+    to.parent.mkdir(parents=True, exist_ok=True)
+    tmp = to.with_name(f".{to.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+    try:
+        os.link(f, tmp)
+    except OSError:
+        shutil.copyfile(f, tmp)
+    os.replace(tmp, to)
 
 
 def _create_stage_array(group: Any, name: str, shape: tuple[int, ...]) -> None:

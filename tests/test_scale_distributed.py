@@ -57,6 +57,15 @@ def test_local_cluster_build_equals_in_process(reference: MapPack, pix4d_ortho: 
         pack = _build(pix4d_ortho, tmp_path / "dist.fpack", workers=2)
     assert pack.stages["describe"] and pack.manifest["stages"]["describe"]["summary"]["dask_workers"] == 2
     _assert_same_pack(reference, pack)
+    # the staged images encode as the pack's, so placement links their chunk files instead of re-encoding them
+    import zarr
+
+    from mapbuild import distributed as dist
+
+    stage = zarr.open_group(store=str(tmp_path / "stage.zarr"), mode="a")
+    dist._create_stage_array(stage, "images", (4, pack.grid.tile_px, pack.grid.tile_px, 3))
+    assert dist._same_encoding(stage["images"], zarr.open_array(store=str(pack.path / "arrays.zarr"),
+                                                                path="tiles/images", mode="r"))
 
 
 class KillOnce(distributed.WorkerPlugin):  # type: ignore[name-defined,misc]
@@ -77,7 +86,8 @@ class KillOnce(distributed.WorkerPlugin):  # type: ignore[name-defined,misc]
 
 
 def test_worker_killed_mid_build_loses_nothing(reference_pca: MapPack, pix4d_ortho: Path, tmp_path: Path) -> None:
-    prefixes = ["tile-block-64-", "describe-48-"]  # one death while tiling, one while describing
+    # one death while tiling, one while placing the staged tiles (linked again on retry), one while describing
+    prefixes = ["tile-block-64-", "place_block-", "describe-48-"]
     cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None)
     try:
         with distributed.Client(cluster) as client:
