@@ -206,6 +206,10 @@ def tile_block(job: _TileJob, c0: int, c1: int) -> dict[str, Any]:
     rows: list[dict[str, Any]] = []
     n_invalid = n_outside = 0
     best = 0.0
+    # the block's cells staged as one slice (zarr encodes its chunks concurrently; a cell not kept stays all
+    # fill, which zarr does not store): one write per cell cost twice as much per tile
+    img = np.zeros((c1 - c0, *images.shape[1:]), np.uint8)
+    th = np.zeros((c1 - c0, *thumbs.shape[1:]), np.uint8)
     with rasterio.Env(GDAL_CACHEMAX=int(job.conf.gdal_cache_mb), GDAL_NUM_THREADS="1"):
         for cand in range(c0, c1):
             cell = cut_cell(reader, job.grid, job.conf, crs, names, boxes, cand)
@@ -216,9 +220,12 @@ def tile_block(job: _TileJob, c0: int, c1: int) -> dict[str, Any]:
                 n_invalid += 1
             else:
                 assert cell.row is not None
-                images[cand] = cell.image
-                thumbs[cand] = cell.thumb
+                img[cand - c0], th[cand - c0] = cell.image, cell.thumb
                 rows.append({"cand": cand, **cell.row})
+    if rows:
+        lo, hi = int(rows[0]["cand"]), int(rows[-1]["cand"]) + 1
+        images[lo:hi] = img[lo - c0: hi - c0]
+        thumbs[lo:hi] = th[lo - c0: hi - c0]
     out = {"c0": c0, "c1": c1, "rows": rows, "skipped_invalid": n_invalid, "skipped_outside": n_outside, "best": best}
     _write_marker(marker, out)
     return out
