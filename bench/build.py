@@ -95,6 +95,8 @@ def main(argv: list[str] | None = None) -> int:
           f"| 2 workers over 1 worker | {runs['Dask, 1 worker']['wall_s'] / runs['Dask, 2 workers']['wall_s']:.2f}x "
           f"| | |")
     print(f"\n(command: python bench/build.py {' '.join(argv if argv is not None else sys.argv[1:])})")
+    for p in paths.values():  # every run builds afresh: the packs (gigabytes at 9.4 km^2) are not kept, the logs are
+        shutil.rmtree(p, ignore_errors=True)
     return 0
 
 
