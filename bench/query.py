@@ -13,7 +13,6 @@ cache). "right" is the top tile within one tile stride of the frame's GNSS truth
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import statistics
 import subprocess
@@ -52,35 +51,30 @@ print(json.dumps({"imports_s": t1 - t0, "open_s": t2 - t1, "laps_s": laps}))
 
 def frames(flight: Path, n: int) -> list[dict[str, Any]]:
     """``n`` camera frames spread over the flight (after its first 5 s), each with the heading and range at
-    its time and its GNSS truth."""
+    its time and its GNSS truth (the flight as :class:`runtime.flight.Flight` reads it)."""
     from runtime.flight import Flight
 
     fl = Flight.open(flight)
-    cam = flight / "mav0" / "cam0"
-    with open(cam / "data.csv") as f:
-        names = dict(row[:2] for row in csv.reader(f) if row and not row[0].startswith("#"))
+    if fl.heading is None or fl.range is None or fl.gnss is None:
+        raise SystemExit(f"{flight}: bench/query.py needs the heading0, range0 and gnss0 folders")
     t = np.asarray(fl.frame_t_ns, np.int64)
-    picks = t[np.linspace(np.searchsorted(t, t[0] + 5_000_000_000), len(t) - 1, n).astype(int)]
+    picks = np.linspace(np.searchsorted(t, t[0] + 5_000_000_000), len(t) - 1, n).astype(int)
 
-    def at(folder: str, ts: int) -> np.ndarray:
-        d = np.loadtxt(flight / "mav0" / folder / "data.csv", delimiter=",", comments="#", ndmin=2)
-        return np.asarray(d[int(np.argmin(np.abs(d[:, 0] - ts))), 1:], float)
+    def near(series_t: np.ndarray, ts: int) -> int:
+        return int(np.argmin(np.abs(np.asarray(series_t, np.int64) - ts)))
 
-    return [{"image": str(cam / "data" / names[str(ts)]), "heading": float(at("heading0", ts)[0]),
-             "agl": float(at("range0", ts)[0]), "latlon": at("gnss0", ts)[:2].tolist()} for ts in picks]
-
-
-def one_process(pack: Path, camera: Path, q: dict[str, Any]) -> tuple[float, dict[str, Any]]:
-    cmd = [str(FOUNDLOC), "query", "--pack", str(pack), q["image"], "--heading", f"{q['heading']:.2f}",
-           "--agl", f"{q['agl']:.2f}", "--camera", str(camera), "-k", "5"]
-    t0 = time.perf_counter()
-    out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
-    return time.perf_counter() - t0, json.loads(out)
+    out = []
+    for i in picks:
+        h, r, g = near(fl.heading.t_ns, t[i]), near(fl.range.t_ns, t[i]), near(fl.gnss.t_ns, t[i])
+        out.append({"image": str(fl.frame_files[i]), "heading": float(fl.heading.values[h]),
+                    "agl": float(fl.range.values[r]),
+                    "latlon": [float(fl.gnss.latitude[g]), float(fl.gnss.longitude[g])]})
+    return out
 
 
-def many(pack: Path, camera: Path, qs: list[dict[str, Any]]) -> tuple[float, list[dict[str, Any]]]:
-    """All the frames as IMAGE arguments of one process (they share the heading option, so each is queried
-    with the first frame's heading: the answers are not scored, the time is)."""
+def timed_query(pack: Path, camera: Path, qs: list[dict[str, Any]]) -> tuple[float, Any]:
+    """``foundloc query`` of the frames ``qs`` in one process, with the first frame's heading and height (several
+    IMAGE arguments share the options: only a single frame's answer is scored); its wall seconds and JSON."""
     cmd = [str(FOUNDLOC), "query", "--pack", str(pack), *[q["image"] for q in qs], "--heading",
            f"{qs[0]['heading']:.2f}", "--agl", f"{qs[0]['agl']:.2f}", "--camera", str(camera), "-k", "5"]
     t0 = time.perf_counter()
@@ -114,11 +108,11 @@ def main(argv: list[str] | None = None) -> int:
     opened = MapPack.open(pack, verify=False)
     walls, hits, stages = [], 0, []
     for q in qs:
-        wall, ans = one_process(pack, camera, q)
+        wall, ans = timed_query(pack, camera, [q])
         walls.append(wall)
         hits += right(opened, ans, q["latlon"])
         stages.append(ans["seconds"])
-    batch_wall, batch = many(pack, camera, qs)
+    batch_wall, batch = timed_query(pack, camera, qs)
     spec = json.dumps({"pack": str(pack), "camera": str(camera), "queries": qs})
     br = json.loads(subprocess.run([sys.executable, "-c", _BREAKDOWN, spec], capture_output=True, text=True,
                                    check=True, cwd=REPO).stdout)
