@@ -10,7 +10,8 @@ ahead by the prefetch thread. The process (and the back end's, which inherits it
 
 Printed: the real-time factor (flight time / wall time; target >= 3), the frame path's CPU time per frame
 (target <= one frame period), the frame latency p99 (target <= 50 ms; the time a replay as fast as possible
-waits for room in the VPR queue is not the frame's and is reported apart as ``replay_wait``), the ATE
+waits for room in the VPR queue, ``replay_wait``, and for the VIO back end, ``vio.backend.wait``, is not the frame's
+and is reported apart: paced or live, a keyframe is deferred instead of waited for), the ATE
 against the truth and the time to first fix, the per-stage profile, and the load average before and after
 (a loaded machine understates the factor: re-run it idle).
 
@@ -43,11 +44,13 @@ PROFILE = [
     ("vio", "frame", "VIO, all of it"),
     ("vio.frontend", "frame", "  front end: KLT tracking, keyframe choice"),
     ("vio.backend.submit", "frame", "  back end: keyframe sent to its process"),
-    ("vio.backend.wait", "frame", "  back end: waiting for the previous keyframe's update (as fast as possible)"),
+    ("vio.backend.window", "frame", "  back end: a window's first keyframes, waited for (the scale check needs them)"),
+    ("vio.backend.wait", "frame", "  back end: waiting for the previous keyframe's update (the replay's, as fast as "
+     "possible; paced: past vio.backend.defer_max_s)"),
     ("vio.backend", "back end", "  back end: smoother update (keyframes; its own process with the run's placement)"),
     ("fusion.retrievals", "frame", "fusion of finished queries: filter, alignment, integrity"),
     ("fusion+write", "frame", "EKF predict/update + output row"),
-    ("frame_latency", "frame", "frame latency: arrival to row written"),
+    ("frame_latency", "frame", "frame latency: arrival to row written (without the replay's waits)"),
     ("vpr.heading_search", "VPR", "heading search (no heading known)"),
     ("vpr.prepare", "VPR", "orthorectify the keyframe"),
     ("vpr.extract", "VPR", "dense features (RootSIFT or the ViT)"),
@@ -157,7 +160,8 @@ def table(r: dict[str, Any], label: str) -> str:
              f"{rtf:.2f} | >= 3.00 | {rtf / 3:.2f} |",
              f"| frame path CPU per frame (main thread: VIO + fusion + output) | {fp_ms:.1f} ms | "
              f"<= {period_ms:.1f} ms | {fp_ms / period_ms:.2f} |",
-             f"| frame latency p99 (arrival to row written) | {lat_p99:.1f} ms | <= 50 ms | {lat_p99 / 50:.2f} |",
+             f"| frame latency p99 (arrival to row written, without the replay's waits) | {lat_p99:.1f} ms | "
+             f"<= 50 ms | {lat_p99 / 50:.2f} |",
              "| CPU / wall, the back end's process included (cores busy on average) | "
              f"{r['cpu_s'] / r['wall_s']:.2f} | <= 2 | "
              f"{r['cpu_s'] / r['wall_s'] / 2:.2f} |",
@@ -166,7 +170,8 @@ def table(r: dict[str, Any], label: str) -> str:
              "", *profile(doc, r["frames"])]
     lines += ["", f"keyframes submitted {c['keyframes_submitted']}, dropped {c['keyframes_dropped']}, "
               f"late frames {c['late_frames']}, VIO resets {c['vio_resets']}, keyframes that waited for the VIO back "
-              f"end {doc.get('vio_backend_waits')}; load average "
+              f"end {doc.get('vio_backend_waits')}, VIO keyframes moved to a later frame while it was busy "
+              f"{doc.get('vio_backend_deferred')} (paced: vio.backend.when_busy defer); load average "
               f"{'/'.join(f'{x:.2f}' for x in r['load'][0])} before, "
               f"{'/'.join(f'{x:.2f}' for x in r['load'][1])} after"]
     st = c.get("strip") or {}

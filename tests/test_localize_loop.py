@@ -263,6 +263,29 @@ def test_conf_run_json_repeats_the_run(world: dict[str, Path], first_run: Path, 
     assert a["config"] == b["config"] and a["counts"] == b["counts"]
 
 
+def test_a_paced_run_defers_busy_vio_keyframes_and_a_replay_waits(world: dict[str, Path], first_run: Path,
+                                                                    tmp_path: Path) -> None:
+    """``vio.backend.when_busy`` auto: paced (or live) the VIO defers a keyframe while its back end is busy, a replay
+    as fast as possible waits (its output independent of the machine); run.json records the policy used."""
+    from runtime.errors import ConfigError
+    from runtime.localize.conf import paced_vio, resolve_run_conf
+    from runtime.vio.conf import WhenBusy
+
+    out = tmp_path / "paced"
+    res = _cli("--pack", world["pack"], "--flight", world["flight"], "--out", out, "--realtime", "--speed", 2,
+               "--quiet")
+    assert res.exit_code == 0, res.output
+    paced, fast = (json.loads((d / "run.json").read_text()) for d in (out, first_run))
+    assert paced["config"]["vio"]["backend"]["when_busy"] == "defer"
+    assert fast["config"]["vio"]["backend"]["when_busy"] == "wait" and fast["vio_backend_deferred"] == 0
+    assert paced["config_requested"]["vio"]["backend"]["when_busy"] == "auto"  # what a rerun compares
+    assert isinstance(paced["vio_backend_deferred"], int) and paced["counts"]["frames"] > 0
+    rc = resolve_run_conf({"vio": {"backend": {"when_busy": "wait"}}})
+    assert paced_vio(rc.vio, paced=True).backend.when_busy is WhenBusy.WAIT  # a policy asked for is kept
+    with pytest.raises(ConfigError, match="vio.backend.defer_max_s"):
+        resolve_run_conf({"vio": {"backend": {"defer_max_s": -0.1}}})
+
+
 def test_conf_file_layers_and_option_errors(world: dict[str, Path], first_run: Path, tmp_path: Path) -> None:
     """Presets, then the file, then the options given; errors name the option, or the file's setting."""
     f = tmp_path / "run.yaml"

@@ -103,3 +103,94 @@ def test_the_child_ends_with_its_owner_and_ignores_the_stop_signals() -> None:
     del rb
     gc.collect()
     assert proc.wait(timeout=10) == 0
+
+
+def test_a_busy_back_end_postpones_keyframes_instead_of_holding_frames(texture, inline) -> None:
+    """Paced or live (``WhenBusy.DEFER``): while the back end's process cannot answer (stopped here for 1.5 s of
+    flight, as a machine that falls behind would leave it), keyframes move to later frames, no frame waits, and the
+    track stays as good as inline once it answers again."""
+    import threading
+
+    tex, gsd = texture
+    traj, _, events = flight_events(tex, gsd, duration_s=9.0, seed=3)
+    vio = VioEstimator(camera(), make_conf("default", {"backend": {"placement": "process", "when_busy": "defer",
+                                                                   "defer_max_s": 3.0}}))
+    assert isinstance(vio.backend, RemoteBackend)
+    pid, stopped = vio.backend._proc.pid, False
+    # should a frame wait after all, the child goes on again after a while (the count below then fails the test)
+    safety = threading.Timer(60.0, lambda: os.kill(pid, signal.SIGCONT))
+    rows = []
+    try:
+        for kind, t, payload in events:
+            if not stopped and t * 1e-9 >= 5.0:
+                os.kill(pid, signal.SIGSTOP)
+                stopped = True
+                safety.start()
+                kf_before, deferred_before = vio.stats.keyframes, vio.stats.backend_deferred
+            if stopped and t * 1e-9 >= 6.5 and not safety.finished.is_set():
+                kf_stopped = vio.stats.keyframes - kf_before
+                os.kill(pid, signal.SIGCONT)
+                safety.cancel()
+            e = vio.feed(kind, t, payload)
+            if e is not None:
+                rows.append((t, e.T_odom_body[:3, 3].copy(), e.status, traj.pose(t * 1e-9)[:3, 3]))
+    finally:
+        safety.cancel()
+        os.kill(pid, signal.SIGCONT)
+        vio.close()
+    assert vio.stats.resets == 0 and vio.stats.backend_waits == 0  # no frame waited for the stopped child
+    assert vio.stats.backend_deferred > deferred_before and kf_stopped <= 1  # one keyframe went in, then deferral
+    assert all(s is VioStatus.TRACKING for t, _, s, _ in rows if t * 1e-9 > 5.0)
+    assert vio.stats.keyframes >= inline[0].stats.keyframes - 4  # 1.5 s without new keyframes, then as before
+
+    def rmse(rs):
+        ok = [(p, g) for _, p, s, g in rs if s is VioStatus.TRACKING]
+        return drift(np.array([p for p, _ in ok]), np.array([g for _, g in ok])).rmse_m
+
+    ri = rmse([(t, p, s, g) for t, p, s, _, g in inline[1]])
+    assert rmse(rows) < 1.5 * ri + 0.05, (ri, rmse(rows))
+
+
+def _spiked(events, at_s: float, acc_z: float = 400.0):
+    """The flight's events with one accelerometer sample beyond a consumer chip's 16 g range at ``at_s``."""
+    done = False
+    for kind, t, payload in events:
+        if kind == "imu" and not done and t * 1e-9 >= at_s:
+            payload, done = (payload[0], payload[1] + np.array([0.0, 0.0, acc_z])), True
+        yield kind, t, payload
+
+
+def test_a_prediction_across_clipped_imu_samples_is_not_tracking(texture) -> None:
+    """A sample at the full-scale range is no measurement: the frames predicted across it are DEGRADED until a
+    keyframe after it is smoothed, and a busy back end is then waited for, not deferred (its answer says whether
+    the window took the sample)."""
+    import threading
+
+    # deferring for longer than the rest of the flight: only the clipped sample makes a keyframe wait
+
+    tex, gsd = texture
+    traj, _, events = flight_events(tex, gsd, duration_s=9.0, seed=3)
+    vio = VioEstimator(camera(), make_conf("default", {"backend": {"placement": "process", "when_busy": "defer",
+                                                                   "defer_max_s": 10.0}}))
+    assert isinstance(vio.backend, RemoteBackend)
+    pid = vio.backend._proc.pid
+    resume = threading.Timer(2.0, lambda: os.kill(pid, signal.SIGCONT))  # the child answers again after a while
+    statuses, stopped = [], False
+    try:
+        for kind, t, payload in _spiked(events, 5.1):
+            if not stopped and t * 1e-9 >= 5.0:
+                os.kill(pid, signal.SIGSTOP)
+                stopped = True
+                resume.start()
+            e = vio.feed(kind, t, payload)
+            if e is not None:
+                statuses.append((t * 1e-9, e.status))
+    finally:
+        resume.cancel()
+        os.kill(pid, signal.SIGCONT)
+        vio.close()
+    after = [s for t, s in statuses if t > 5.1]
+    before = [s for t, s in statuses if 4.0 < t < 5.0]
+    assert set(before) == {VioStatus.TRACKING}
+    assert VioStatus.TRACKING not in after[:3] and vio.stats.backend_waits >= 1
+    assert VioStatus.RESET not in after

@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +25,7 @@ from runtime.localize.keyframes import KeyframeConf
 from runtime.localize.strip import StripConf
 from runtime.localize.strip import check_conf as check_strip_conf
 from runtime.vio.conf import PRESETS as VIO_PRESETS
-from runtime.vio.conf import VioConf
+from runtime.vio.conf import VioConf, WhenBusy
 from runtime.vpr.large import RegionConf
 from runtime.vpr.verify import VerifyConf
 from runtime.vpr.verify import check_conf as check_verify_conf
@@ -188,6 +188,21 @@ def check_run_conf(conf: RunConf) -> None:
     if acc is not None and not (math.isfinite(acc) and acc >= 0):
         raise ConfigError("pipeline.fusion.map_accuracy_m", f"must be a distance of 0 m or more, got {acc}")
     check_strip_conf(conf.pipeline.strip, "pipeline.strip")
+    defer = conf.vio.backend.defer_max_s
+    if not (math.isfinite(defer) and 0 <= defer <= conf.vio.backend.lag_s):
+        raise ConfigError("vio.backend.defer_max_s", f"must be between 0 and vio.backend.lag_s "
+                          f"({conf.vio.backend.lag_s} s), got {defer}",
+                          hint="0 waits for the back end at once, like vio.backend.when_busy: wait")
+
+
+def paced_vio(vio: VioConf, paced: bool) -> VioConf:
+    """``vio`` with ``backend.when_busy`` resolved for the run (``WhenBusy.AUTO``): a paced or live run defers a
+    keyframe while the back end is busy (its frames are never held up), a replay as fast as possible waits for it
+    (its output does not depend on the machine's timing)."""
+    b = vio.backend
+    if b.when_busy is not WhenBusy.AUTO:
+        return vio
+    return replace(vio, backend=replace(b, when_busy=WhenBusy.DEFER if paced else WhenBusy.WAIT))
 
 
 def read_conf_file(path: Path) -> dict[str, Any]:

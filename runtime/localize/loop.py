@@ -71,6 +71,7 @@ class Pending:
     agl_vio: float | None  # the VIO's height above its ground plane at this frame (fallback for the range)
     arrive: float  # perf_counter when the frame was taken from the source
     cov_odom: F64 | None = None  # the VIO's 6x6 pose covariance at this frame (None: recorded poses)
+    replay_wait_s: float = 0.0  # the VIO waiting for its back end as fast as possible: the replay's time
 
 
 @dataclass
@@ -150,7 +151,7 @@ class FrameLoop:
         self.keyframes = KeyframeSelector(conf.keyframes)
         # a replay as fast as possible knows the range/compass sample just after a frame; live sensors and a
         # replay paced like them wait for none (waiting would hold the frame, and those behind it, in pending)
-        lookahead = not (live or conf.realtime)
+        lookahead = self._as_fast = not (live or conf.realtime)
         self.range = Nearest(has_range, lookahead)
         self.heading = Nearest(has_heading, lookahead)
         self.state = LoopState(next_progress_s=conf.progress_every_s)
@@ -240,14 +241,18 @@ class FrameLoop:
         st.t_last_frame = now
         T_odom_body, vio_status = self.odometry.frame(i, now, s.image)
         self._time("vio", time.thread_time() - cpu0, time.perf_counter() - arrive)
-        for name, (cpu, wall) in getattr(self.odometry, "stages", {}).items():
+        stages = getattr(self.odometry, "stages", {})
+        for name, (cpu, wall) in stages.items():
             self._time(f"vio.{name}", cpu, wall)
+        # as fast as possible the VIO waits for the back end so that the replay's output does not depend on the
+        # machine (runtime.vio.conf.WhenBusy); paced or live it defers the keyframe instead, and a wait is the frame's
+        replay_wait = stages.get("backend.wait", (0.0, 0.0))[1] if self._as_fast else 0.0
         self.odometry_log.add(now, T_odom_body, vio_status)
         p_odom = T_odom_body[:3, 3].copy()
         is_kf = self.worker is not None and vio_status is not VioStatus.INITIALISING and self.keyframes(now, p_odom)
         st.pending.append(Pending(i, now, s.image if is_kf else NO_IMAGE, T_odom_body, vio_status, p_odom, is_kf,
                                   self.odometry.agl(p_odom) if is_kf else None, arrive,
-                                  getattr(self.odometry, "last_cov", None)))
+                                  getattr(self.odometry, "last_cov", None), replay_wait))
         if conf.max_frames is not None and st.n_seen >= conf.max_frames:
             st.stopping = True
 
@@ -374,7 +379,7 @@ class FrameLoop:
         self._emit(fusion.on_vio(f.t_ns, f.p_odom, f.status, f.cov_odom), f.T_odom_body)
         td = time.perf_counter()
         self._time("fusion+write", time.thread_time() - cc, td - tc)
-        self.frame_latency.add(td - f.arrive - waited)
+        self.frame_latency.add(td - f.arrive - waited - f.replay_wait_s)
 
     def _time(self, stage: str, cpu_s: float, wall_s: float) -> None:
         self.cpu.add(stage, cpu_s)

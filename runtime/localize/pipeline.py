@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from runtime.errors import ConfigError, LocalizationError
-from runtime.localize.conf import PipelineConf, RunConf, run_conf
+from runtime.localize.conf import PipelineConf, RunConf, paced_vio, run_conf
 from runtime.localize.fusion import Baseline
 from runtime.localize.keyframes import KeyframeConf
 from runtime.localize.loop import FrameLoop, MapGeometry
@@ -143,7 +143,9 @@ def _run(rc: RunConf, inputs: RunInputs, spec: Any, source: Any, pack: Any, *, s
         raise LocalizationError(f"{inputs.flight}: the flight has {n_known} camera frames; need at least 2")
     out = inputs.out
     out.mkdir(parents=True, exist_ok=True)
-    odo = odometry if odometry is not None else make_odometry(source, rc.vio)
+    live = bool(getattr(source, "live", False))
+    # run.json's resolved config is the VIO's own (start_report), so it records the policy the run used
+    odo = odometry if odometry is not None else make_odometry(source, paced_vio(rc.vio, paced=conf.realtime or live))
     import scipy.stats  # noqa: F401  # the fusion's chi-square quantiles: a 1.5 s import, here, not in the first frame
     # make_query is looked up here, in this module, so a caller can wrap the keyframe query
     query_fn = None if no_vpr else make_query(pack, source, rc)
@@ -158,7 +160,6 @@ def _run(rc: RunConf, inputs: RunInputs, spec: Any, source: Any, pack: Any, *, s
     if query_fn is not None:
         # A replay as fast as possible waits for VPR (every keyframe is queried); paced or live, the frame
         # path never waits: the stalest keyframe is dropped when VPR is busy.
-        live = bool(getattr(source, "live", False))
         worker = QueryWorker(query_fn, conf.queue_size, blocking=not (conf.realtime or live),
                              synchronous=conf.sync_vpr, stall_s=conf.vpr_stall_s)
     odo_log = OdometryLog(out)

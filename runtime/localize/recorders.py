@@ -289,11 +289,14 @@ def vio_counts(odometry: Any) -> dict[str, int]:
     return {"vio_backend_restarts": int(getattr(vio.backend, "restarts", 0))}
 
 
-def vio_waits(odometry: Any) -> int | None:
-    """Keyframes whose frame waited for the back end's process (the machine slower than a keyframe interval): a
-    figure of the machine, beside the timings, not a count of the result (None: no such VIO)."""
-    vio = getattr(odometry, "vio", None)
-    return None if vio is None else int(vio.stats.backend_waits)
+def vio_waits(odometry: Any) -> dict[str, int | None]:
+    """Keyframes whose frame waited for the back end's process, and keyframes moved to a later frame instead (paced
+    and live runs), both when the machine was slower than a keyframe interval: figures of the machine, beside the
+    timings, not counts of the result (None: no such VIO)."""
+    stats = getattr(getattr(odometry, "vio", None), "stats", None)
+    if stats is None:
+        return {"vio_backend_waits": None, "vio_backend_deferred": None}
+    return {"vio_backend_waits": int(stats.backend_waits), "vio_backend_deferred": int(stats.backend_deferred)}
 
 
 def finish_report(doc: dict[str, Any], loop: FrameLoop, inputs: Any, spec: Any,
@@ -328,7 +331,7 @@ def finish_report(doc: dict[str, Any], loop: FrameLoop, inputs: Any, spec: Any,
         first_fix_s=(st.fusion.first_fix_ns - st.t0) * 1e-9 if st.fusion.first_fix_ns is not None else None,
         timings=timings,  # wall time per stage; cpu_timings: the CPU time of the thread that ran it
         cpu_timings=cpu_timings,
-        vio_backend_waits=vio_waits(loop.odometry),
+        **vio_waits(loop.odometry),
         counts={
             "frames": c.frames - c.gap_rows, "retrievals": c.retrievals, "filtered_out": c.filtered_out,
             "alignments": c.alignments, "trusted_alignments": c.trusted_alignments, "reanchors": c.reanchors,

@@ -56,6 +56,18 @@ class Placement(enum.Enum):
     PROCESS = "process"
 
 
+class WhenBusy(enum.Enum):
+    """What a keyframe's frame does while the back end's process still updates the keyframe before
+    (``Placement.PROCESS``). ``WAIT``: it waits, so that a replay's output does not depend on the machine's timing.
+    ``DEFER``: the keyframe moves to a later frame, for at most ``BackendConf.defer_max_s`` (then it waits), so
+    that a machine that falls behind postpones keyframes instead of delaying frames. ``AUTO``: ``foundloc run``
+    defers when paced or live and waits in a replay as fast as possible; the estimator alone waits."""
+
+    AUTO = "auto"
+    WAIT = "wait"
+    DEFER = "defer"
+
+
 @dataclass(frozen=True)
 class FrontendConf:
     max_features: int = 180
@@ -165,6 +177,13 @@ class BackendConf:
     lm_max_retries: int = 3  # failed damped trials before a continuation iteration stops (Backend._optimise)
     landmark_window: LandmarkWindow = LandmarkWindow.LAST_SEEN
     placement: Placement = Placement.INLINE  # ``foundloc run`` runs it in a process (runtime.localize.conf)
+    # A keyframe due while the back end's process still updates the one before (WhenBusy): auto defers it in paced
+    # and live runs and waits in a replay as fast as possible (its output then does not depend on the machine)
+    when_busy: WhenBusy = WhenBusy.AUTO
+    # The longest a keyframe is deferred, then it waits. Paced on the independent flights the update took 63-72 ms
+    # (p99 191 ms) against a keyframe every 0.55 s: 0.3 s more gives the back end 1.5x that interval, and a keyframe
+    # that late still shares most tracks with the one before (a keyframe comes at least every kf_max_dt_s 0.8 s)
+    defer_max_s: float = 0.3
 
     def __post_init__(self) -> None:
         coerce_enum_fields(self)

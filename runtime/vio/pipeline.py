@@ -12,7 +12,8 @@ State machine (reported in :class:`runtime.types.VioStatus`):
   IMU factors and the altitude factor only, so the covariance grows), after an IMU gap, or for a
   frame whose timestamp is a duplicate or out of order (it repeats the last estimate); and when a window failed
   on an IMU shock (samples at the chip's full-scale range: a bump, a crash stop): a new window starts at the
-  last pose once the IMU is clear of it, without a reset, and reports tracking once the flow check agrees.
+  last pose once the IMU is clear of it, without a reset, and reports tracking once the flow check agrees; and
+  while the estimate is an IMU prediction across such samples, until a keyframe after them is smoothed.
 - ``RESET`` on the frame where the estimator restarted: after an implausible state or a failed
   optimisation, a long IMU gap, or ``max_degraded_s`` of IMU-only propagation. The restart keeps
   the last good pose (the odometry frame stays continuous) with a broad velocity prior.
@@ -22,8 +23,10 @@ reports its smoothed state. ``PROCESS`` (``foundloc run``; :mod:`runtime.vio.rem
 passed the flow check, a keyframe's frame sends the keyframe to the back end's process and reports the IMU
 prediction from the keyframe before; the smoothed state is taken at the next keyframe (waiting for it only when
 the machine is slower than a keyframe interval, counted in ``VioStats.backend_waits``), so a replay's output does
-not depend on the machine's timing. Until the check passes (the start of a window) the keyframe is waited for as
-inline: the check needs the smoothed states.
+not depend on the machine's timing. Paced or live (``WhenBusy.DEFER``), a keyframe whose previous update is not
+back yet moves to the next frames instead, for at most ``defer_max_s`` (counted in ``VioStats.backend_deferred``):
+a machine that falls behind postpones keyframes, never frames. Until the check passes (the start of a window) the
+keyframe is waited for as inline: the check needs the smoothed states.
 
 The output is never NaN: every estimate is checked before it is returned.
 """
@@ -45,7 +48,7 @@ from runtime.frames import make_T
 from runtime.timing import StageClock
 from runtime.types import Keyframe, VioEstimate, VioStatus
 from runtime.vio.backend import Backend, BackendError, InconsistentStateError, KfState
-from runtime.vio.conf import Placement, VioConf
+from runtime.vio.conf import Placement, VioConf, WhenBusy
 from runtime.vio.flowcheck import FlowMetric, GateResult, ScaleGate
 from runtime.vio.frontend import FrameTracks, Frontend
 from runtime.vio.imu import ImuBuffer, preintegration_params
@@ -69,6 +72,7 @@ class VioStats:
     first_pass: GateResult | None = None
     gate_log: list[tuple[int, GateResult]] = field(default_factory=list)
     backend_waits: int = 0  # keyframes whose frame waited for the previous keyframe's update (process placement)
+    backend_deferred: int = 0  # keyframes moved to a later frame while the back end was busy (WhenBusy.DEFER)
 
 
 @dataclass
@@ -95,6 +99,7 @@ class VioEstimator:
         else:
             self.backend = Backend(camera, self.conf, self.pim_params)
         self._submitted: _Submitted | None = None
+        self._deferred_since: int | None = None  # the frame a keyframe came due while the back end was busy
         self.R_body_cam = camera.T_body_cam_matrix[:3, :3]
         self.stats = VioStats()
         # this frame's time per stage: front end (tracking), back end (smoother, keyframes only)
@@ -215,6 +220,7 @@ class VioEstimator:
         self.stats.resets += 1
         self.stats.reasons.append(f"{t_ns}: reset: {why.strip().splitlines()[0]}")
         self._submitted = None
+        self._deferred_since = None
         self._after_shock = False
         last, kf = self._last, self._last_kf
         self._pim = None
@@ -303,10 +309,14 @@ class VioEstimator:
         # the frontend keeps its own keyframe clock (it restarts with the tracks); the backend needs an IMU
         # interval of at least kf_min_dt_s too: a bias random walk over a few samples is a near-rigid link
         is_kf = (tracks.is_keyframe and vision_ok and dt_kf >= c.frontend.kf_min_dt_s) \
-            or dt_kf >= max(c.frontend.kf_max_dt_s, 0.2)
+            or dt_kf >= max(c.frontend.kf_max_dt_s, 0.2) or self._deferred_since is not None
         self._prev_tracks = tracks
-        if is_kf and self._submitted is not None:
-            self._take_submitted()
+        if is_kf and self._submitted is not None and self._postpone(t_ns):
+            is_kf = False
+        elif is_kf:
+            self._deferred_since = None
+            if self._submitted is not None:
+                self._take_submitted()
         if not is_kf:  # between keyframes: IMU prediction from the last keyframe
             T, v, cov = self._predicted()
             if vision_ok:
@@ -358,12 +368,12 @@ class VioEstimator:
             with self.clock("backend"):
                 return self.backend.add_keyframe(t_ns, self._pim, tracks, rng, baro_z)
         pim, backend = self._pim, self.backend
-        return self._waited(lambda: backend.add_keyframe(t_ns, pim, tracks, rng, baro_z))
+        return self._waited(lambda: backend.add_keyframe(t_ns, pim, tracks, rng, baro_z), "backend.window")
 
-    def _waited(self, call: Callable[[], KfState]) -> KfState:
+    def _waited(self, call: Callable[[], KfState], stage: str) -> KfState:
         """A keyframe's state from the back end process, waited for; its stage time is the child's own."""
         assert isinstance(self.backend, RemoteBackend)
-        with self.clock("backend.wait"):
+        with self.clock(stage):
             kf = call()
         self.clock.add("backend", self.backend.last_cpu_s, self.backend.last_wall_s)
         return kf
@@ -381,6 +391,18 @@ class VioEstimator:
             self.imu.integrate(self._pim, t0, t1)
             t0 = t1
 
+    def _postpone(self, t_ns: int) -> bool:
+        """Whether a keyframe due now moves to a later frame: the back end is still updating the one before and the
+        estimator defers (``WhenBusy.DEFER``), for at most ``defer_max_s`` since it came due."""
+        b = self.conf.backend
+        if b.when_busy is not WhenBusy.DEFER or b.defer_max_s <= 0 or not isinstance(self.backend, RemoteBackend) \
+                or self.backend.ready() or self._clipped_since(self._last_kf):
+            return False  # after clipped samples the back end's answer says whether the window took them: wait
+        if self._deferred_since is None:
+            self._deferred_since = t_ns
+            self.stats.backend_deferred += 1
+        return (t_ns - self._deferred_since) * 1e-9 < b.defer_max_s
+
     def _take_submitted(self) -> None:
         """The state of the keyframe in the back end process, before the next one is submitted (waits for it if it
         is not ready: counted). Taking it at a keyframe, not when it happens to be ready, keeps a replay's output
@@ -389,7 +411,12 @@ class VioEstimator:
         sub, self._submitted = self._submitted, None
         if not self.backend.ready():
             self.stats.backend_waits += 1
-        self._keyframe_done(self._waited(self.backend.collect), sub.image, sub.frames)
+        self._keyframe_done(self._waited(self.backend.collect, "backend.wait"), sub.image, sub.frames)
+
+    def _clipped_since(self, kf: KfState | None) -> bool:
+        """Whether IMU samples at the full-scale range came after keyframe ``kf``: a prediction from it integrates
+        samples that are no measurement (at the independent flights' hard stop, 300 m/s^2 for a sample)."""
+        return kf is not None and self._shock_end is not None and self._shock_end > kf.t_ns
 
     def _status(self, kf: KfState, degraded: bool) -> VioStatus:
         index = self._submitted.index if self._submitted is not None else kf.index  # the newest keyframe's
@@ -397,7 +424,7 @@ class VioEstimator:
             return VioStatus.DEGRADED if self._after_shock else VioStatus.INITIALISING
         if not self._confirmed:
             return VioStatus.DEGRADED if self._after_shock else VioStatus.INITIALISING
-        if degraded or kf.n_visual == 0:
+        if degraded or kf.n_visual == 0 or self._clipped_since(kf):
             return VioStatus.DEGRADED
         return VioStatus.TRACKING
 
