@@ -20,7 +20,6 @@ from runtime.vpr.retrieval import Retriever
 from runtime.vpr.verify import (
     Verification,
     VerifyConf,
-    angles_for,
     cell_correlation,
     cell_placements,
     orientation_field,
@@ -142,30 +141,6 @@ def test_the_reference_cache_changes_nothing_but_the_work(pack_2018: Path, raste
             assert a.verified is not None and x.verified is not None
             assert np.array_equal(a.verified.scores, x.verified.scores)
     assert warm.verifier.field_hits >= warm.verifier.conf.top_k and cold.verifier.field_hits == 0
-
-
-def test_a_heading_known_to_a_few_degrees_is_verified_at_one_angle(pack_2018: Path, raster_2020: tuple) -> None:
-    """A trusted alignment's heading (3 sigma within ``one_angle_within_deg``) is screened and verified at one
-    angle, as a retriever configured with that angle alone does, and finds the place as often as three angles."""
-    r = Retriever.from_pack(pack_2018)
-    one = Retriever.from_pack(pack_2018, verify=VerifyConf(angles_deg=(0.0,)))
-    conf = r.verifier.conf
-    assert angles_for(conf, 1.0) == (0.0,)
-    assert angles_for(conf, 2.0) == angles_for(conf, None) == angles_for(conf, float("nan")) == conf.angles_deg
-    hits = {1: 0, 3: 0}
-    places = _places(r, 16)
-    for e, n, h in places:
-        view = r.prepare(_view(raster_2020, e, n, h), heading_deg=h)
-        ids, scores = r.search(r.describe([view]), r.shortlist(5, True))
-        tid, sc = ids[0][ids[0] >= 0], scores[0][ids[0] >= 0]
-        a, b, three = r.verified(view, tid, sc, 5, heading_sigma_deg=1.0), one.verified(view, tid, sc, 5), \
-            r.verified(view, tid, sc, 5)
-        assert np.array_equal(a[0], b[0]) and a[2] is not None and b[2] is not None
-        assert np.array_equal(a[2].scores, b[2].scores)
-        for n_angles, res in ((1, a), (3, three)):
-            hits[n_angles] += bool(np.hypot(*(r.pack.tiles.easting[res[0][0]] - e,
-                                              r.pack.tiles.northing[res[0][0]] - n)) <= 300.0)
-    assert hits[1] >= hits[3] - 1 and hits[1] >= 0.75 * len(places), hits
 
 
 def test_no_heading_and_no_screen_search_keeps_the_vlad_order(pack_2018: Path, raster_2020: tuple) -> None:
@@ -303,7 +278,7 @@ def test_foundloc_query_reports_the_verified_ranking(pack_2018: Path, raster_202
                                                 ("max_view_px", 4), ("coarse_k", -1), ("coarse_view_px", 4),
                                                 ("coarse_vlad_weight", float("nan")), ("coarse_blur_px", -1.0),
                                                 ("whole_map_mpx", -1.0), ("heading_search_deg", 120.0),
-                                                ("cache_references", -1), ("one_angle_within_deg", -1.0),
+                                                ("cache_references", -1),
                                                 ("heading_search_deg", float("nan"))])
 def test_unusable_verification_settings_are_refused_by_name(setting: str, value: object) -> None:
     from runtime.errors import ConfigError

@@ -412,11 +412,9 @@ class FrameLoop:
         rng = self.range.value(f.t_ns)
         agl = height_from_range(rng, T[:3, :3]) if rng is not None else f.agl_vio
         yaw_mb, source = fusion.query_heading(math.atan2(T[1, 0], T[0, 0]), registration=self.conf.registration_heading)
-        prior = search_prior(fusion)
-        sigma = fusion.alignment.yaw_std_rad if prior is not None and fusion.alignment is not None else None
         return QueryJob(f.t_ns, f.index, f.image, T[:3, :3].copy(), f.p_odom, agl, yaw_mb, self.heading.value(f.t_ns),
-                        source if source is not None else HeadingSource.ALIGNMENT, prior,
-                        self._compass_offset() if yaw_mb is None else 0.0, self.state.n_resets, sigma)
+                        source if source is not None else HeadingSource.ALIGNMENT, search_prior(fusion),
+                        self._compass_offset() if yaw_mb is None else 0.0, self.state.n_resets)
 
     def _compass_offset(self) -> float:
         """The compass probe offset for the next compass-guided keyframe (0 while the compass registers)."""

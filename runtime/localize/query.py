@@ -44,7 +44,6 @@ class QueryJob:
     prior: tuple[F64, F64] | None = None  # fused (en, cov) after a trusted alignment: region search first
     compass_offset_deg: float = 0.0  # added to the compass heading (a probe past a compass bias)
     odom_epoch: int = 0  # VIO resets so far: the odometry frame p_odom and R_odom_body are in
-    yaw_sigma_rad: float | None = None  # the trusted alignment's yaw 1-sigma, with ``prior`` (verification angles)
 
 
 @dataclass(frozen=True)
@@ -205,9 +204,7 @@ def make_query(pack: Any, flight: Any, conf: PipelineConf | RunConf) -> Callable
             found: RegionResult = region.search(desc, retriever.shortlist(conf.top_k, known), job.prior)
         best, tid, sc = found.row, found.ids, found.scores.astype(float)
         if known:
-            sigma = math.degrees(job.yaw_sigma_rad) if job.yaw_sigma_rad is not None and job.prior is not None \
-                and source is HeadingSource.ALIGNMENT else None
-            tid, sc, _ = retriever.verified(views[best], tid, sc, conf.top_k, clock, sigma)
+            tid, sc, _ = retriever.verified(views[best], tid, sc, conf.top_k, clock)
         en = np.stack([pack.tiles.easting[tid], pack.tiles.northing[tid]], axis=1).astype(float)
         reg = None
         if use_reg and job.agl_m:

@@ -33,7 +33,7 @@ from runtime.vpr import index as vindex
 from runtime.vpr.conf import VprConf, conf_from_dict
 from runtime.vpr.pca import Pca
 from runtime.vpr.prepare import PreparedView, ViewCentre, prepare_view
-from runtime.vpr.verify import HeadingFound, Verification, Verified, Verifier, VerifyConf, angles_for, rerank
+from runtime.vpr.verify import HeadingFound, Verification, Verified, Verifier, VerifyConf, rerank
 from runtime.vpr.vlad import vlad
 
 F32 = NDArray[np.float32]
@@ -280,19 +280,17 @@ class Retriever:
 
     def verified(
         self, view: PreparedView, tile_ids: NDArray[np.int64], scores: Any, k: int,
-        clock: StageClock | None = None, heading_sigma_deg: float | None = None,
+        clock: StageClock | None = None,
     ) -> tuple[NDArray[np.int64], Any, Verified | None]:
         """The best ``k`` of a VLAD shortlist (ids and their VLAD scores, best first), re-ranked by spatial
         verification of ``view`` (:mod:`runtime.vpr.verify`) with its result in the same order; the VLAD
-        order and None when verification does not run. ``clock`` times the stages ``screen`` and ``verify``;
-        ``heading_sigma_deg``, the view's heading 1-sigma when known, chooses the angles tried (``angles_for``)."""
+        order and None when verification does not run. ``clock`` times the stages ``screen`` and ``verify``."""
         clock = clock if clock is not None else StageClock()
-        angles = angles_for(self.verifier.conf, heading_sigma_deg)
         with clock("screen"):
-            keep = self.verifier.screen(view, tile_ids, np.asarray(scores, float), angles)
+            keep = self.verifier.screen(view, tile_ids, np.asarray(scores, float))
         tile_ids, scores = tile_ids[keep], scores[keep]
         with clock("verify"):
-            checked = self.verifier.verify(view, tile_ids, angles=angles)
+            checked = self.verifier.verify(view, tile_ids)
         if checked is None:
             return tile_ids[:k], scores[:k], None
         order = rerank(np.asarray(scores, float), checked.scores, self.verifier.conf.vlad_weight)[:k]

@@ -96,9 +96,6 @@ class VerifyConf:
     # views, R@1 at a heading error of 0 / 5 / 10 deg: one angle 0.86 / 0.86 / 0.65, these three
     # 0.85 / 0.87 / 0.82 (VLAD alone 0.50 / 0.46 / 0.43); a compass errs by that much near motors
     angles_deg: tuple[float, ...] = (-8.0, 0.0, 8.0)
-    # a heading known to within this (3 sigma of a trusted alignment's yaw) is verified and screened at one angle,
-    # a third of the cost: by the measurement above one angle is as good as three up to 5 deg of heading error
-    one_angle_within_deg: float = 5.0
     # with no heading given, the screen's correlation over the whole map is tried at headings this far apart
     # and the best peak's heading is verified as if it had been given (0: the VLAD search over
     # ``n_rotations`` headings instead). Measured on the Autzen dusk flight's first 14 keyframes (a town,
@@ -213,19 +210,10 @@ def check_conf(conf: VerifyConf, where: str = "verify") -> None:
         raise ConfigError(f"{where}.angles_deg", f"needs at least one finite angle, got {list(conf.angles_deg)}",
                           hint="[0.0] verifies at the given heading only")
     for name in ("vlad_weight", "coarse_vlad_weight", "blur_px", "coarse_blur_px", "whole_map_mpx",
-                 "heading_search_mpx", "screen_cache_mb", "one_angle_within_deg"):
+                 "heading_search_mpx", "screen_cache_mb"):
         v = getattr(conf, name)
         if not (math.isfinite(v) and v >= 0):
             raise ConfigError(f"{where}.{name}", f"must be a finite number >= 0, got {v}")
-
-
-def angles_for(conf: VerifyConf, heading_sigma_deg: float | None) -> tuple[float, ...]:
-    """The heading errors to try for a view whose heading has this 1-sigma (None: unknown, as a compass's):
-    one angle when 3 sigma is within ``one_angle_within_deg``, else ``angles_deg``."""
-    if heading_sigma_deg is not None and math.isfinite(heading_sigma_deg) \
-            and 3.0 * heading_sigma_deg <= conf.one_angle_within_deg:
-        return (0.0,)
-    return tuple(conf.angles_deg)
 
 
 def rerank(vlad: F64, verified: F64, vlad_weight: float) -> NDArray[np.int64]:
@@ -258,12 +246,11 @@ class Verifier:
         c = self.conf
         return self.available and c.screens and self._map_mpx(c.coarse_view_px) <= c.whole_map_mpx
 
-    def verify(self, view: PreparedView, tile_ids: NDArray[np.int64], coarse: bool = False,
-               angles: tuple[float, ...] | None = None) -> Verified | None:
+    def verify(self, view: PreparedView, tile_ids: NDArray[np.int64], coarse: bool = False) -> Verified | None:
         """Scores of ``tile_ids`` for ``view`` (north-up, as prepared for the query) at the full working size,
-        or the screen's coarse one, at the heading errors ``angles`` (default ``angles_deg``); None when the view
-        has too little valid ground or verification is not available."""
-        work = self._work(view, coarse, angles) if len(tile_ids) else None
+        or the screen's coarse one; None when the view has too little valid ground or verification is not
+        available."""
+        work = self._work(view, coarse) if len(tile_ids) else None
         return None if work is None else self._scores(work, tile_ids)
 
     def _scores(self, work: _Work, tile_ids: NDArray[np.int64]) -> Verified:
@@ -287,17 +274,15 @@ class Verifier:
                 en[i] = ref.px_to_en(px - pad)[0]
         return Verified(scores, en)
 
-    def screen(self, view: PreparedView, tile_ids: NDArray[np.int64], vlad: F64,
-               angles: tuple[float, ...] | None = None) -> NDArray[np.int64]:
+    def screen(self, view: PreparedView, tile_ids: NDArray[np.int64], vlad: F64) -> NDArray[np.int64]:
         """Indices into ``tile_ids`` (a VLAD shortlist, best first, with its cosines ``vlad``) of the
         ``top_k`` worth verifying in full: the best by coarse correlation + ``coarse_vlad_weight`` * VLAD,
-        over all of them when the whole map is screened at once, else over the first ``coarse_k`` (at the
-        heading errors ``angles``, default ``angles_deg``). The VLAD order's first ``top_k`` when the screen is
-        off or cannot run."""
+        over all of them when the whole map is screened at once, else over the first ``coarse_k``. The VLAD
+        order's first ``top_k`` when the screen is off or cannot run."""
         n, k = len(tile_ids), self.conf.top_k
         if not self.conf.screens or n <= k:
             return np.arange(min(n, k), dtype=np.int64)
-        work = self._work(view, coarse=True, angles=angles)
+        work = self._work(view, coarse=True)
         if work is None:
             return np.arange(k, dtype=np.int64)
         scores = self._whole_map_scores(work, tile_ids)
