@@ -12,8 +12,9 @@ Printed: the real-time factor (flight time / wall time; target >= 3), the frame 
 (target <= one frame period), the frame latency p99 (target <= 50 ms; the time a replay as fast as possible
 waits for room in the VPR queue, ``replay_wait``, and for the VIO back end, ``vio.backend.wait``, is not the frame's
 and is reported apart: paced or live, a keyframe is deferred instead of waited for), the ATE
-against the truth and the time to first fix, the per-stage profile, and the load average before and after
-(a loaded machine understates the factor: re-run it idle).
+against the truth and the time to first fix, the per-stage profile, and the load average and a fixed Python
+loop's seconds before and after each run (a loaded machine, or a shared host on a slow spell, understates the
+factor: re-run it idle, and compare runs whose loop took as long).
 
     python bench/realtime.py                # ~3-5 min on 2 idle cores the first time (map, pack, flight
                                             # are cached under --work), ~1 min afterwards
@@ -111,6 +112,15 @@ def pin(cores: int) -> str:
     return f"{len(allowed)}"
 
 
+def host_probe_s() -> float:
+    """Seconds of a fixed pure-Python loop: a shared host's slow spells change every figure, and the load average
+    does not show them (the probe, run before and after each run, does)."""
+    t0, acc = time.perf_counter(), 0
+    for i in range(10**7):
+        acc += i
+    return time.perf_counter() - t0
+
+
 def measure(pack: Path, flight: Path, out: Path, realtime: bool, profile: bool,
             vio_preset: str = "default") -> dict[str, Any]:
     from runtime.commands.eval import evaluate_run
@@ -125,7 +135,7 @@ def measure(pack: Path, flight: Path, out: Path, realtime: bool, profile: bool,
         import cProfile
 
         prof = cProfile.Profile()
-    load0 = os.getloadavg()
+    probe0, load0 = host_probe_s(), os.getloadavg()
     import resource
 
     def children_cpu() -> float:  # the VIO back end's process, once it has ended (the run closes it)
@@ -142,9 +152,11 @@ def measure(pack: Path, flight: Path, out: Path, realtime: bool, profile: bool,
     wall = time.perf_counter() - wall0
     cpu, main = time.process_time() + children_cpu() - cpu0, time.thread_time() - main0
     load1 = os.getloadavg()
+    probe1 = host_probe_s()
     ev = evaluate_run(out, flight, pack, plots=False).evaluation
     n = int(doc["counts"]["frames"])
     return {"doc": doc, "wall_s": wall, "cpu_s": cpu, "main_cpu_s": main, "frames": n, "load": (load0, load1),
+            "probe_s": (probe0, probe1),
             "ate_mean_m": float(ev.ate.mean), "ttff_s": float(ev.time_to_first_fix_s)}
 
 
@@ -171,9 +183,10 @@ def table(r: dict[str, Any], label: str) -> str:
     lines += ["", f"keyframes submitted {c['keyframes_submitted']}, dropped {c['keyframes_dropped']}, "
               f"late frames {c['late_frames']}, VIO resets {c['vio_resets']}, keyframes that waited for the VIO back "
               f"end {doc.get('vio_backend_waits')}, VIO keyframes moved to a later frame while it was busy "
-              f"{doc.get('vio_backend_deferred')} (paced: vio.backend.when_busy defer); load average "
-              f"{'/'.join(f'{x:.2f}' for x in r['load'][0])} before, "
-              f"{'/'.join(f'{x:.2f}' for x in r['load'][1])} after"]
+              f"{doc.get('vio_backend_deferred')} (paced and live runs defer, a replay as fast as possible waits); "
+              f"load average {'/'.join(f'{x:.2f}' for x in r['load'][0])} before, "
+              f"{'/'.join(f'{x:.2f}' for x in r['load'][1])} after; host speed: a 10⁷-step Python loop took "
+              f"{r['probe_s'][0]:.2f} s before and {r['probe_s'][1]:.2f} s after"]
     st = c.get("strip") or {}
     if st.get("matches"):
         lines.append(f"strip matching (VPR thread): {st['matches']} matches ({st['full_searches']} over every yaw, "
