@@ -12,9 +12,9 @@ Printed: the real-time factor (flight time / wall time; target >= 3), the frame 
 (target <= one frame period), the frame latency p99 (target <= 50 ms; the time a replay as fast as possible
 waits for room in the VPR queue, ``replay_wait``, and for the VIO back end, ``vio.backend.wait``, is not the frame's
 and is reported apart: paced or live, a keyframe is deferred instead of waited for), the ATE
-against the truth and the time to first fix, the per-stage profile, and the load average and a fixed Python
-loop's seconds before and after each run (a loaded machine, or a shared host on a slow spell, understates the
-factor: re-run it idle, and compare runs whose loop took as long).
+against the truth and the time to first fix, the per-stage profile, and the load average and the seconds of a
+fixed Python loop and a fixed native workload before and after each run (a loaded machine, or a shared host on a
+slow spell, understates the factor: re-run it idle, and compare runs whose probes took as long).
 
     python bench/realtime.py                # ~3-5 min on 2 idle cores the first time (map, pack, flight
                                             # are cached under --work), ~1 min afterwards
@@ -112,13 +112,24 @@ def pin(cores: int) -> str:
     return f"{len(allowed)}"
 
 
-def host_probe_s() -> float:
-    """Seconds of a fixed pure-Python loop: a shared host's slow spells change every figure, and the load average
-    does not show them (the probe, run before and after each run, does)."""
+def host_probe_s() -> tuple[float, float]:
+    """Seconds of a fixed pure-Python loop and of a fixed native workload (a 1024 px OpenCV DFT and a 32 MB sort,
+    memory-bound like the tracker and the smoother): a shared host's slow spells change every figure, the
+    load average does not show them, and they can slow native code while Python runs at its usual speed."""
+    import cv2
+    import numpy as np
+
     t0, acc = time.perf_counter(), 0
     for i in range(10**7):
         acc += i
-    return time.perf_counter() - t0
+    t1 = time.perf_counter()
+    rng = np.random.default_rng(0)
+    img, vals = rng.random((1024, 1024), dtype=np.float32), rng.random(4_000_000)
+    t2 = time.perf_counter()
+    for _ in range(80):
+        cv2.dft(img)
+    np.sort(vals)
+    return t1 - t0, time.perf_counter() - t2
 
 
 def measure(pack: Path, flight: Path, out: Path, realtime: bool, profile: bool,
@@ -185,8 +196,9 @@ def table(r: dict[str, Any], label: str) -> str:
               f"end {doc.get('vio_backend_waits')}, VIO keyframes moved to a later frame while it was busy "
               f"{doc.get('vio_backend_deferred')} (paced and live runs defer, a replay as fast as possible waits); "
               f"load average {'/'.join(f'{x:.2f}' for x in r['load'][0])} before, "
-              f"{'/'.join(f'{x:.2f}' for x in r['load'][1])} after; host speed: a 10⁷-step Python loop took "
-              f"{r['probe_s'][0]:.2f} s before and {r['probe_s'][1]:.2f} s after"]
+              f"{'/'.join(f'{x:.2f}' for x in r['load'][1])} after; host speed before / after: a 10⁷-step Python "
+              f"loop {r['probe_s'][0][0]:.2f} / {r['probe_s'][1][0]:.2f} s, a native workload "
+              f"{r['probe_s'][0][1]:.2f} / {r['probe_s'][1][1]:.2f} s"]
     st = c.get("strip") or {}
     if st.get("matches"):
         lines.append(f"strip matching (VPR thread): {st['matches']} matches ({st['full_searches']} over every yaw, "
