@@ -219,8 +219,7 @@ class VioEstimator:
         measures the velocity again (from the flow and the range or barometer) instead of taking the wrong one."""
         self.stats.resets += 1
         self.stats.reasons.append(f"{t_ns}: reset: {why.strip().splitlines()[0]}")
-        self._submitted = None
-        self._deferred_since = None
+        self._drop_submitted()
         self._after_shock = False
         last, kf = self._last, self._last_kf
         self._pim = None
@@ -403,6 +402,11 @@ class VioEstimator:
             self.stats.backend_deferred += 1
         return (t_ns - self._deferred_since) * 1e-9 < b.defer_max_s
 
+    def _drop_submitted(self) -> None:
+        """The window is given up or started again: the keyframe in the back end, and one deferred, are of no use."""
+        self._submitted = None
+        self._deferred_since = None
+
     def _take_submitted(self) -> None:
         """The state of the keyframe in the back end process, before the next one is submitted (waits for it if it
         is not ready: counted). Taking it at a keyframe, not when it happens to be ready, keeps a replay's output
@@ -489,7 +493,7 @@ class VioEstimator:
         if rng is not None:
             z_ground, ground_sigma = float(T[2, 3] - rng * T[2, 2]), c.backend.range_sigma_m
         self.stats.reinits += 1
-        self._submitted = None
+        self._drop_submitted()
         self.stats.reasons.append(f"{t_ns}: re-initialise: the window's velocity is {r.err_mps:.2f} m/s off the flow's "
                                   f"({r.z:.1f} sigma; scale {r.scale:.3f} at {r.speed_mps:.1f} m/s)")
         new_kf = self.backend.start(t_ns, T, v0, max(sigma, c.gate.min_sigma_mps), c.init.moving_tilt_sigma_rad,
@@ -527,7 +531,7 @@ class VioEstimator:
         check the status is DEGRADED at the last pose."""
         kf = self._last_kf
         self.stats.shocks += 1
-        self._submitted = None
+        self._drop_submitted()
         self.stats.reasons.append(f"{t_ns}: IMU shock (samples at the full-scale range): the window starts again "
                                   f"after {why.strip().splitlines()[0][:80]}")
         if kf is not None and self._last is not None:
