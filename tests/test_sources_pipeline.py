@@ -371,7 +371,8 @@ def test_foundloc_run_on_live_camera_and_mavlink(world: dict[str, Path], tmp_pat
     doc = json.loads((out / "run.json").read_text())
     assert doc["complete"] and doc["source"]["kind"] == "live" and doc["source"]["mavlink"].startswith("udpin:")
     c = doc["counts"]
-    assert c["camera_frames"] >= N_LIVE - 8  # a loaded machine may drop a few
+    assert c["camera_frames"] >= N_LIVE - 8  # a loaded machine may drop a few, and says so: every frame the camera
+    assert c["camera_frames"] + c["frames_dropped"] == N_LIVE  # gave was localized or counted as dropped
     tr = read_trajectory(out / "trajectory.csv")
     assert len(tr.t_ns) == c["camera_frames"] + c["gap_rows"] and np.all(np.diff(tr.t_ns) > 0)
     assert abs(tr.t_ns[-1] * 1e-9 - time.time()) < 60  # host clock stamps

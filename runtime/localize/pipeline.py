@@ -55,6 +55,7 @@ from runtime.localize.recorders import (
     TruthLog,
     abandon_on_error,
     finish_report,
+    source_counts,
     start_report,
 )
 from runtime.localize.vio_ip import initial_pose_from_truth, truth_flight
@@ -193,6 +194,7 @@ def _run(rc: RunConf, inputs: RunInputs, spec: Any, source: Any, pack: Any, *, s
     if truth is not None:
         doc["flight"]["path"] = str(truth.close())
     finish_report(doc, loop, inputs, spec, external, wall, notes)
+    doc["counts"].update(source_counts(source))
     write_run_json(out, doc)
     return doc
 

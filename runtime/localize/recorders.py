@@ -289,6 +289,15 @@ def vio_counts(odometry: Any) -> dict[str, int]:
     return {"vio_backend_restarts": int(getattr(vio.backend, "restarts", 0))}
 
 
+def source_counts(source: Any) -> dict[str, int]:
+    """What the source itself dropped: a live camera's frames beyond its queue (``frames_dropped``: the loop fell
+    behind the camera) and samples that came too late to be used (``late_samples``); nothing for a recording."""
+    stats = getattr(source, "stats", None)
+    if not isinstance(stats, dict) or "frames_dropped" not in stats:
+        return {}
+    return {"frames_dropped": int(stats["frames_dropped"]), "late_samples": int(stats.get("late", 0))}
+
+
 def vio_waits(odometry: Any) -> dict[str, int | None]:
     """Keyframes whose frame waited for the back end's process, and keyframes moved to a later frame instead (paced
     and live runs), both when the machine was slower than a keyframe interval: figures of the machine, beside the
