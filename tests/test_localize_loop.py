@@ -280,6 +280,8 @@ def test_a_paced_run_defers_busy_vio_keyframes_and_a_replay_waits(world: dict[st
     assert fast["config"]["vio"]["backend"]["when_busy"] == "wait" and fast["vio_backend_deferred"] == 0
     assert paced["config_requested"]["vio"]["backend"]["when_busy"] == "auto"  # what a rerun compares
     assert isinstance(paced["vio_backend_deferred"], int) and paced["counts"]["frames"] > 0
+    # the summary says when the run skipped work to keep its frames on time (a timing of this machine)
+    assert ("fell behind" in res.output) == bool(paced["counts"]["keyframes_dropped"] or paced["vio_backend_deferred"])
     rc = resolve_run_conf({"vio": {"backend": {"when_busy": "wait"}}})
     assert paced_vio(rc.vio, paced=True).backend.when_busy is WhenBusy.WAIT  # a policy asked for is kept
     with pytest.raises(ConfigError, match="vio.backend.defer_max_s"):

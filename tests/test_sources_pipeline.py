@@ -373,6 +373,10 @@ def test_foundloc_run_on_live_camera_and_mavlink(world: dict[str, Path], tmp_pat
     c = doc["counts"]
     assert c["camera_frames"] >= N_LIVE - 8  # a loaded machine may drop a few, and says so: every frame the camera
     assert c["camera_frames"] + c["frames_dropped"] == N_LIVE  # gave was localized or counted as dropped
+    # ... and the command's own summary says what it skipped, or nothing when it skipped nothing
+    assert (f"{c['frames_dropped']} camera frames dropped" in res.output) == (c["frames_dropped"] > 0)
+    assert ("fell behind" in res.output) == (c["frames_dropped"] + c["keyframes_dropped"]
+                                             + (doc["vio_backend_deferred"] or 0) > 0)
     tr = read_trajectory(out / "trajectory.csv")
     assert len(tr.t_ns) == c["camera_frames"] + c["gap_rows"] and np.all(np.diff(tr.t_ns) > 0)
     assert abs(tr.t_ns[-1] * 1e-9 - time.time()) < 60  # host clock stamps

@@ -363,3 +363,15 @@ def _run(o: RunOptions, out: Path, conf: RunConf, found: PackCandidates, spec: S
         f"{'never' if ff is None else f'{ff:.1f} s'}, real-time factor {rtf:.2f}, "
         f"frame latency p50 {lat.get('p50_ms', float('nan')):.1f} ms p99 {lat.get('p99_ms', float('nan')):.1f} ms"
     )
+    behind = _fell_behind(doc)
+    if behind:
+        typer.echo(f"{out}: the machine fell behind: {behind} (no frame was held for them)")
+
+
+def _fell_behind(doc: dict[str, Any]) -> str:
+    """What a run skipped to keep its frames on time (live and paced runs), in words; empty when nothing."""
+    c = doc["counts"]
+    parts = [(c.get("keyframes_dropped") or 0, "VPR keyframes dropped"),
+             (doc.get("vio_backend_deferred") or 0, "VIO keyframes deferred"),
+             (c.get("frames_dropped") or 0, "camera frames dropped")]
+    return ", ".join(f"{n} {what}" for n, what in parts if n)
