@@ -268,7 +268,7 @@ def test_a_paced_run_defers_busy_vio_keyframes_and_a_replay_waits(world: dict[st
     """``vio.backend.when_busy`` auto: paced (or live) the VIO defers a keyframe while its back end is busy, a replay
     as fast as possible waits (its output independent of the machine); run.json records the policy used."""
     from runtime.errors import ConfigError
-    from runtime.localize.conf import paced_vio, resolve_run_conf
+    from runtime.localize.conf import resolve_run_conf, resolve_when_busy
     from runtime.vio.conf import WhenBusy
 
     out = tmp_path / "paced"
@@ -283,7 +283,7 @@ def test_a_paced_run_defers_busy_vio_keyframes_and_a_replay_waits(world: dict[st
     # the summary says when the run skipped work to keep its frames on time (a timing of this machine)
     assert ("fell behind" in res.output) == bool(paced["counts"]["keyframes_dropped"] or paced["vio_backend_deferred"])
     rc = resolve_run_conf({"vio": {"backend": {"when_busy": "wait"}}})
-    assert paced_vio(rc.vio, paced=True).backend.when_busy is WhenBusy.WAIT  # a policy asked for is kept
+    assert resolve_when_busy(rc.vio, paced=True).backend.when_busy is WhenBusy.WAIT  # a policy asked for is kept
     with pytest.raises(ConfigError, match="vio.backend.defer_max_s"):
         resolve_run_conf({"vio": {"backend": {"defer_max_s": -0.1}}})
 

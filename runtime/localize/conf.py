@@ -195,7 +195,7 @@ def check_run_conf(conf: RunConf) -> None:
                           hint="0 waits for the back end at once, like vio.backend.when_busy: wait")
 
 
-def paced_vio(vio: VioConf, paced: bool) -> VioConf:
+def resolve_when_busy(vio: VioConf, paced: bool) -> VioConf:
     """``vio`` with ``backend.when_busy`` resolved for the run (``WhenBusy.AUTO``): a paced or live run defers a
     keyframe while the back end is busy (its frames are never held up), a replay as fast as possible waits for it
     (its output does not depend on the machine's timing)."""

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from runtime.errors import ConfigError, LocalizationError
-from runtime.localize.conf import PipelineConf, RunConf, paced_vio, run_conf
+from runtime.localize.conf import PipelineConf, RunConf, resolve_when_busy, run_conf
 from runtime.localize.fusion import Baseline
 from runtime.localize.keyframes import KeyframeConf
 from runtime.localize.loop import FrameLoop, MapGeometry
@@ -146,7 +146,8 @@ def _run(rc: RunConf, inputs: RunInputs, spec: Any, source: Any, pack: Any, *, s
     out.mkdir(parents=True, exist_ok=True)
     live = bool(getattr(source, "live", False))
     # run.json's resolved config is the VIO's own (start_report), so it records the policy the run used
-    odo = odometry if odometry is not None else make_odometry(source, paced_vio(rc.vio, paced=conf.realtime or live))
+    vio = resolve_when_busy(rc.vio, paced=conf.realtime or live)
+    odo = odometry if odometry is not None else make_odometry(source, vio)
     import scipy.stats  # noqa: F401  # the fusion's chi-square quantiles: a 1.5 s import, here, not in the first frame
     # make_query is looked up here, in this module, so a caller can wrap the keyframe query
     query_fn = None if no_vpr else make_query(pack, source, rc)

@@ -298,7 +298,7 @@ def source_counts(source: Any) -> dict[str, int]:
     return {"frames_dropped": int(stats["frames_dropped"]), "late_samples": int(stats.get("late", 0))}
 
 
-def vio_waits(odometry: Any) -> dict[str, int | None]:
+def vio_busy_counts(odometry: Any) -> dict[str, int | None]:
     """Keyframes whose frame waited for the back end's process, and keyframes moved to a later frame instead (paced
     and live runs), both when the machine was slower than a keyframe interval: figures of the machine, beside the
     timings, not counts of the result (None: no such VIO)."""
@@ -340,7 +340,7 @@ def finish_report(doc: dict[str, Any], loop: FrameLoop, inputs: Any, spec: Any,
         first_fix_s=(st.fusion.first_fix_ns - st.t0) * 1e-9 if st.fusion.first_fix_ns is not None else None,
         timings=timings,  # wall time per stage; cpu_timings: the CPU time of the thread that ran it
         cpu_timings=cpu_timings,
-        **vio_waits(loop.odometry),
+        **vio_busy_counts(loop.odometry),
         counts={
             "frames": c.frames - c.gap_rows, "retrievals": c.retrievals, "filtered_out": c.filtered_out,
             "alignments": c.alignments, "trusted_alignments": c.trusted_alignments, "reanchors": c.reanchors,
